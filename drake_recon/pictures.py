@@ -1,0 +1,46 @@
+"""Pictures a person looks at instead of reading arrays (matplotlib, headless)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from perception.scanning import Scan, part_colors  # noqa: E402
+
+
+def scan_picture(scan: Scan, out: Path, title: str = "") -> None:
+    """The cloud coloured by part from two front corners, interior points ringed in black.
+
+    The second panel looks from the side the open parts swung toward, so the interior that
+    the opening revealed faces the viewer.
+    """
+    p = scan.points_norm
+    colors = part_colors(scan.part_ids)
+    cams = scan.camera_poses[:, :3, 3] @ scan.T_NW[:3, :3].T + scan.T_NW[:3, 3]
+    front = cams[0] - 0.5
+    az_front = np.degrees(np.arctan2(front[1], front[0]))
+    fig = plt.figure(figsize=(12, 6))
+    for k, (daz, elev) in enumerate([(-35, 25), (35, 35)]):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=colors, s=2, depthshade=False, linewidths=0)
+        if scan.interior.any():
+            q = p[scan.interior]
+            ax.scatter(q[:, 0], q[:, 1], q[:, 2], facecolors="none", edgecolors="k", s=6, linewidths=0.3)
+        ax.view_init(elev=elev, azim=az_front + daz)
+        ax.set_box_aspect((1, 1, 1))
+        ax.set_xlim(0, 1), ax.set_ylim(0, 1), ax.set_zlim(0, 1)
+        ax.set_xlabel("x"), ax.set_ylabel("y"), ax.set_zlabel("z")
+    handles = [plt.Line2D([], [], ls="", marker="o", color=part_colors(np.array([i]))[0], label=n)
+               for i, n in enumerate(scan.part_names)]
+    handles.append(plt.Line2D([], [], ls="", marker="o", mfc="none", mec="k", label=f"interior ({int(scan.interior.sum())} pts)"))
+    fig.legend(handles=handles, loc="lower center", ncol=min(len(handles), 6), frameon=False)
+    opened = ", ".join(f"{k}={v:.2f}" for k, v in scan.joint_positions.items() if abs(v) > 1e-6) or "all parts closed"
+    fig.suptitle(f"{title}  ({len(p)} points, normalised frame; {opened})")
+    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.savefig(out, dpi=110)
+    plt.close(fig)

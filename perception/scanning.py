@@ -1,0 +1,247 @@
+"""The paper's mobile scan: a front view, a box estimate, two side views, one fused cloud.
+
+Depth and label images come from Drake's VTK renderer through the scene graph's
+``QueryObject`` at any camera pose, the way a head camera sees the world once the robot
+has driven there. Each point carries its ground-truth part (from the label image) and an
+``interior`` flag: the point lies on a surface that no camera on a dome around the object
+sees with every part closed (DESIGN.md section 5).
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+from pydrake.geometry import (ClippingRange, ColorRenderCamera, DepthRange, DepthRenderCamera, RenderCameraCore,
+                              SceneGraph)
+from pydrake.math import RigidTransform
+from pydrake.systems.sensors import CameraInfo
+from scipy.spatial import cKDTree
+
+from drake_recon.config import ScanConfig
+from drake_recon.errors import InputError
+from drake_recon.world import RENDERER, World
+from perception.sampling import farthest_point_indices
+
+MIN_POINTS = 200  # a fused scan with fewer valid points is reported as empty
+
+
+@dc.dataclass
+class Scan:
+    """One fused scan of one state. Points are in the world frame; ``T_NW`` maps to the normalised frame."""
+
+    points: np.ndarray  # (N, 3) float32
+    normals: np.ndarray  # (N, 3) float32, unit, toward the camera that saw the point
+    part_ids: np.ndarray  # (N,) int16, index into part_names
+    interior: np.ndarray  # (N,) bool
+    camera_poses: np.ndarray  # (V, 4, 4) X_WC of the views, in scan order
+    T_NW: np.ndarray  # (4, 4)
+    part_names: list[str]
+    joint_positions: dict[str, float]
+
+    @property
+    def points_norm(self) -> np.ndarray:
+        return self.points @ self.T_NW[:3, :3].T + self.T_NW[:3, 3]
+
+    def save(self, out: Path) -> None:
+        out = Path(out)
+        np.savez_compressed(out / "scan.npz", points=self.points, normals=self.normals, part_ids=self.part_ids,
+                            interior=self.interior, camera_poses=self.camera_poses, T_NW=self.T_NW,
+                            part_names=np.array(self.part_names), joint_names=np.array(list(self.joint_positions)),
+                            joint_positions=np.array(list(self.joint_positions.values()), float))
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points.astype(float)))
+        pcd.normals = o3d.utility.Vector3dVector(self.normals.astype(float))
+        pcd.colors = o3d.utility.Vector3dVector(part_colors(self.part_ids))
+        o3d.io.write_point_cloud(str(out / "scan.ply"), pcd)
+
+    @staticmethod
+    def load(path: Path) -> "Scan":
+        d = np.load(path)
+        return Scan(d["points"], d["normals"], d["part_ids"], d["interior"], d["camera_poses"], d["T_NW"],
+                    [str(s) for s in d["part_names"]], dict(zip([str(s) for s in d["joint_names"]], d["joint_positions"].tolist())))
+
+
+def part_colors(part_ids: np.ndarray) -> np.ndarray:
+    palette = np.array([[0.62, 0.62, 0.62], [0.12, 0.47, 0.71], [1.0, 0.5, 0.05], [0.17, 0.63, 0.17],
+                        [0.84, 0.15, 0.16], [0.58, 0.40, 0.74], [0.55, 0.34, 0.29]])
+    return palette[np.asarray(part_ids) % len(palette)]
+
+
+def look_at(eye, target) -> np.ndarray:
+    """X_WC for a Drake camera (x right, y down, z forward) at ``eye`` looking at ``target``."""
+    eye, target = np.asarray(eye, float), np.asarray(target, float)
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x = x / np.linalg.norm(x) if np.linalg.norm(x) > 1e-6 else np.array([0.0, -1.0, 0.0])
+    y = np.cross(z, x)
+    X = np.eye(4)
+    X[:3, :3] = np.column_stack([x, y, z])
+    X[:3, 3] = eye
+    return X
+
+
+@dc.dataclass
+class _View:
+    clean: np.ndarray  # (M, 3) world points before noise
+    points: np.ndarray  # (M, 3) with noise
+    part_ids: np.ndarray
+    X_WC: np.ndarray
+
+
+class Scanner:
+    """Renders, fuses and labels scans of one world. Keep one per world: it caches the dome."""
+
+    def __init__(self, world: World, config: ScanConfig | None = None):
+        self.world = world
+        self.config = config or world.scenario.scan
+        cam = self.config.camera
+        core = RenderCameraCore(RENDERER, CameraInfo(cam.width, cam.height, np.deg2rad(cam.fov_y_deg)),
+                                ClippingRange(cam.near, cam.far), RigidTransform())
+        self._depth_camera = DepthRenderCamera(core, DepthRange(cam.near + 1e-3, cam.far - 1e-3))
+        self._color_camera = ColorRenderCamera(core)
+        self._K = np.array([[core.intrinsics().focal_x(), core.intrinsics().center_x()],
+                            [core.intrinsics().focal_y(), core.intrinsics().center_y()]])
+        self._dome: list[cKDTree | None] | None = None
+
+    # --- rendering -------------------------------------------------------------------
+    def render(self, context, X_WC: np.ndarray, rng: np.random.Generator | None) -> _View:
+        """One depth + label view, back-projected to world points; noise when ``rng`` is given."""
+        query = self.world.diagram.GetOutputPort("query_object").Eval(context)
+        X = RigidTransform(X_WC)
+        depth = np.asarray(query.RenderDepthImage(self._depth_camera, SceneGraph.world_frame_id(), X).data, dtype=np.float32)[..., 0]
+        label = np.asarray(query.RenderLabelImage(self._color_camera, SceneGraph.world_frame_id(), X).data)[..., 0]
+        part = _lookup(label, self.world.label_to_part)
+        valid = np.isfinite(depth) & (part >= 0)
+        v, u = np.nonzero(valid)
+        z = depth[v, u].astype(np.float64)
+        clean = self._backproject(u, v, z, X_WC)
+        if rng is not None and self.config.noise.enabled:
+            noise = self.config.noise
+            keep = rng.random(len(z)) >= noise.dropout
+            u, v, z, clean = u[keep], v[keep], z[keep], clean[keep]
+            z_noisy = z + rng.normal(0.0, 1.0, len(z)) * (noise.sigma0 + noise.k * z**2)
+            noisy = self._backproject(u, v, z_noisy, X_WC)
+        else:
+            noisy = clean
+        return _View(clean, noisy, part[v, u], X_WC)
+
+    def _backproject(self, u, v, z, X_WC) -> np.ndarray:
+        (fx, cx), (fy, cy) = self._K
+        p_C = np.column_stack([(u - cx) * z / fx, (v - cy) * z / fy, z])
+        return p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
+
+    # --- the paper's three views --------------------------------------------------------
+    def front_view(self) -> np.ndarray:
+        """The first view: in front of the object's placement, where the robot starts."""
+        c = self.config
+        X_WO = self.world.X_WO
+        front = X_WO[:3, 0] * np.array([1.0, 1.0, 0.0])
+        front /= np.linalg.norm(front)
+        base = X_WO[:3, 3] * np.array([1.0, 1.0, 0.0])
+        eye = base + c.first_view_distance * front + np.array([0.0, 0.0, c.first_view_height])
+        return look_at(eye, base + np.array([0.0, 0.0, 0.7]))
+
+    def side_views(self, points: np.ndarray, X_front: np.ndarray) -> list[np.ndarray]:
+        """Two views from the front sides, aimed at the box estimated from the front view's points."""
+        c = self.config
+        lo, hi = points.min(0), points.max(0)
+        center, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
+        dist = c.side_view_margin * radius / np.tan(np.deg2rad(c.camera.fov_y_deg) / 2)
+        toward = X_front[:3, 3] - center
+        az0 = np.arctan2(toward[1], toward[0])
+        views = []
+        for sign in (1.0, -1.0):
+            az = az0 + sign * np.deg2rad(c.side_view_azimuth_deg)
+            height = float(np.clip(center[2] + 0.35 * dist, 1.0, 1.6))  # what a Fetch head reaches
+            horiz = np.sqrt(max(dist**2 - (height - center[2]) ** 2, 0.25))
+            eye = np.array([center[0] + horiz * np.cos(az), center[1] + horiz * np.sin(az), height])
+            views.append(look_at(eye, center))
+        return views
+
+    def scan(self, context, rng: np.random.Generator, n_points: int | None = None) -> Scan:
+        c = self.config
+        n_points = n_points or c.n_points
+        X_front = self.front_view()
+        first = self.render(context, X_front, rng)
+        if len(first.points) < MIN_POINTS:
+            raise InputError("empty scan: the front view sees no object (is it placed in front of the robot?)")
+        views = [first] + [self.render(context, X, rng) for X in self.side_views(first.points, X_front)]
+        per_view = c.raw_cap // len(views)
+        pts, nrm, clean, ids = [], [], [], []
+        for view in views:
+            keep = rng.permutation(len(view.points))[:per_view]
+            p = view.points[keep]
+            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+            pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(c.normal_knn))
+            pcd.orient_normals_towards_camera_location(view.X_WC[:3, 3])
+            pts.append(p)
+            nrm.append(np.asarray(pcd.normals))
+            clean.append(view.clean[keep])
+            ids.append(view.part_ids[keep])
+        pts, nrm, clean, ids = map(np.concatenate, (pts, nrm, clean, ids))
+        if len(pts) < MIN_POINTS:
+            raise InputError(f"empty scan: only {len(pts)} valid points in three views")
+        idx = farthest_point_indices(pts, n_points, rng)
+        interior = self.interior_flags(context, clean[idx], ids[idx])
+        return Scan(points=pts[idx].astype(np.float32), normals=nrm[idx].astype(np.float32), part_ids=ids[idx].astype(np.int16),
+                    interior=interior, camera_poses=np.stack([v.X_WC for v in views]), T_NW=np.asarray(self.world.gt.T_NW),
+                    part_names=[p.name for p in self.world.gt.parts], joint_positions=self.world.joint_positions(context))
+
+    # --- ground-truth interior flags ------------------------------------------------------
+    def dome_views(self) -> list[np.ndarray]:
+        """Cameras all around and above the object, for what is visible with all parts closed."""
+        lo, hi = np.asarray(self.world.gt.bounds_world)
+        center, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
+        dist = 1.2 * radius / np.tan(np.deg2rad(self.config.camera.fov_y_deg) / 2) + 0.2
+        views = []
+        for el in (5.0, 30.0, 60.0):
+            for az in np.arange(0.0, 360.0, 30.0 if el < 50 else 45.0):
+                e, a = np.deg2rad(el), np.deg2rad(az + (15.0 if el == 30.0 else 0.0))
+                eye = center + dist * np.array([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)])
+                views.append(look_at(eye, center))
+        views.append(look_at(center + np.array([0.01, 0.0, dist]), center))
+        return views
+
+    def _dome_trees(self) -> list[cKDTree | None]:
+        """Per part, a KD-tree of rest-visible surface points in the part's link frame."""
+        if self._dome is None:
+            context = self.world.diagram.CreateDefaultContext()  # every joint at 0: all parts closed
+            poses = self.world.link_poses(context)
+            per_part: list[list[np.ndarray]] = [[] for _ in poses]
+            for X in self.dome_views():
+                view = self.render(context, X, rng=None)
+                for k in np.unique(view.part_ids):
+                    X_LW = np.linalg.inv(poses[k])
+                    p = view.clean[view.part_ids == k]
+                    per_part[k].append(p @ X_LW[:3, :3].T + X_LW[:3, 3])
+            self._dome = [cKDTree(np.concatenate(p)) if p else None for p in per_part]
+        return self._dome
+
+    def interior_flags(self, context, clean_points: np.ndarray, part_ids: np.ndarray) -> np.ndarray:
+        trees = self._dome_trees()
+        poses = self.world.link_poses(context)
+        flags = np.zeros(len(clean_points), bool)
+        for k in np.unique(part_ids):
+            sel = part_ids == k
+            X_LW = np.linalg.inv(poses[k])
+            local = clean_points[sel] @ X_LW[:3, :3].T + X_LW[:3, 3]
+            if trees[k] is None:
+                flags[sel] = True
+                continue
+            d, _ = trees[k].query(local, distance_upper_bound=self.config.interior_tolerance)
+            flags[sel] = ~np.isfinite(d)
+        return flags
+
+
+def _lookup(label: np.ndarray, table: dict[int, int]) -> np.ndarray:
+    """Map render labels to part indices; anything else (background, floor) is -1."""
+    lut = np.full(int(max(max(table), label.max())) + 1, -1, np.int16)
+    for k, v in table.items():
+        lut[k] = v
+    out = np.full(label.shape, -1, np.int16)
+    ok = label >= 0
+    out[ok] = lut[label[ok]]
+    return out
