@@ -1,2 +1,122 @@
-def main():
-    pass
+"""The `drake-recon` command line. Every subcommand turns bad input into one line and exit code 2."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from drake_recon.errors import InputError
+
+
+def _object_args(p: argparse.ArgumentParser, variant: bool = True) -> None:
+    from drake_recon.objects.categories import CATEGORIES, VARIANTS
+    from drake_recon.objects.importer import FRONTS
+
+    g = p.add_argument_group("object (either --category/--seed or --object)")
+    g.add_argument("--category", choices=CATEGORIES)
+    g.add_argument("--seed", type=int)
+    if variant:
+        g.add_argument("--variant", choices=VARIANTS, default="default", help="storage only: sliding door or nested drawer")
+    g.add_argument("--object", metavar="PATH", help="a URDF/SDF file (PartNet-Mobility's mobility.urdf too) or a generated object folder")
+    g.add_argument("--height", type=float, help="imported objects: height in metres (default by --category, else 1)")
+    g.add_argument("--up", choices=("z", "y"), default="z", help="imported objects: the file's up axis")
+    g.add_argument("--front", choices=tuple(FRONTS), help="imported objects: the file's front axis (default -x for mobility.urdf, else +x)")
+
+
+def _source(args):
+    from drake_recon.objects.source import ObjectSource
+
+    if args.object is None and (args.category is None or args.seed is None):
+        raise InputError("give --category C --seed N, or --object PATH")
+    if args.object is not None and args.seed is not None:
+        raise InputError("give either --category/--seed or --object, not both")
+    return ObjectSource(category=args.category, seed=args.seed, variant=getattr(args, "variant", "default"), path=args.object,
+                        height=args.height, up=args.up, front=args.front)
+
+
+def cmd_generate(args) -> None:
+    out = Path(args.out)
+    t0 = time.perf_counter()
+    src = _source(args)
+    _, gt = src.materialise(out)
+    moving = ", ".join(f"{p.name} ({p.kind}, {p.joint.type})" for p in gt.moving_parts) or "no movable part"
+    print(f"wrote {out / 'object.sdf'}: {src.describe()}, {moving} [{time.perf_counter() - t0:.2f} s]")
+
+
+def _parse_open(items: list[str]) -> dict[str, float]:
+    out = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        try:
+            out[name] = float(value)
+        except ValueError:
+            sep = ""
+        if not sep or not name:
+            raise InputError(f"--open takes PART=FRACTION (e.g. door_0=1.0), got {item!r}")
+    return out
+
+
+def cmd_scan(args) -> None:
+    from drake_recon.scan_job import scan_object
+
+    scan_object(_source(args), Path(args.out), _parse_open(args.open), noise=not args.no_noise, seed=args.noise_seed,
+                n_points=args.points)
+
+
+def cmd_bench(args) -> None:
+    from drake_recon.bench import run_bench
+
+    run_bench(args.stage, args.split, args.per_category, Path(args.out))
+
+
+def cmd_demo(args) -> None:
+    from drake_recon.scan_job import demo
+
+    demo(Path(args.out))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="drake-recon", description="Interaction-driven active 3D reconstruction on Drake")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("generate", help="write a procedural (or imported) articulated object: SDF, meshes, ground truth")
+    _object_args(p)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_generate)
+
+    p = sub.add_parser("scan", help="scan an object (at rest, or with parts opened) from three views")
+    _object_args(p)
+    p.add_argument("--open", nargs="*", default=[], metavar="PART=FRACTION", help="open parts, 0 closed .. 1 fully open")
+    p.add_argument("--no-noise", action="store_true", help="switch the depth noise model off")
+    p.add_argument("--noise-seed", type=int, default=0)
+    p.add_argument("--points", type=int, default=8192, help="points after farthest-point sampling")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_scan)
+
+    p = sub.add_parser("bench", help="measure a stage over held-out objects; writes STAGE.json and STAGE.md")
+    p.add_argument("stage", choices=("scan",))
+    p.add_argument("--split", choices=("train", "test"), default="test")
+    p.add_argument("--per-category", type=int, default=3)
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("demo", help="the main job on the embedded default object")
+    p.add_argument("--out", default="runs/demo")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except InputError as e:
+        print(f"drake-recon: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

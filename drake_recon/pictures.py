@@ -32,8 +32,11 @@ def scan_picture(scan: Scan, out: Path, title: str = "") -> None:
             q = p[scan.interior]
             ax.scatter(q[:, 0], q[:, 1], q[:, 2], facecolors="none", edgecolors="k", s=6, linewidths=0.3)
         ax.view_init(elev=elev, azim=az_front + daz)
+        lo, hi = np.minimum(p.min(0), 0.0), np.maximum(p.max(0), 1.0)  # an opened part leaves the rest box
+        half = (hi - lo).max() / 2
+        mid = (lo + hi) / 2
         ax.set_box_aspect((1, 1, 1))
-        ax.set_xlim(0, 1), ax.set_ylim(0, 1), ax.set_zlim(0, 1)
+        ax.set_xlim(mid[0] - half, mid[0] + half), ax.set_ylim(mid[1] - half, mid[1] + half), ax.set_zlim(mid[2] - half, mid[2] + half)
         ax.set_xlabel("x"), ax.set_ylabel("y"), ax.set_zlabel("z")
     handles = [plt.Line2D([], [], ls="", marker="o", color=part_colors(np.array([i]))[0], label=n)
                for i, n in enumerate(scan.part_names)]
