@@ -205,8 +205,8 @@ class Scanner:
         views.append(look_at(center + np.array([0.01, 0.0, dist]), center))
         return views
 
-    def _dome_trees(self) -> list[cKDTree | None]:
-        """Per part, a KD-tree of rest-visible surface points in the part's link frame."""
+    def prepare_ground_truth(self) -> list[cKDTree | None]:
+        """Per part, a KD-tree of rest-visible surface points in the part's link frame (built once)."""
         if self._dome is None:
             context = self.world.diagram.CreateDefaultContext()  # every joint at 0: all parts closed
             poses = self.world.link_poses(context)
@@ -221,7 +221,7 @@ class Scanner:
         return self._dome
 
     def interior_flags(self, context, clean_points: np.ndarray, part_ids: np.ndarray) -> np.ndarray:
-        trees = self._dome_trees()
+        trees = self.prepare_ground_truth()
         poses = self.world.link_poses(context)
         flags = np.zeros(len(clean_points), bool)
         for k in np.unique(part_ids):

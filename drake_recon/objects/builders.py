@@ -99,12 +99,16 @@ def drawer(name: str, y: tuple[float, float], z: tuple[float, float], front_x: f
 
 def side_door(name: str, y: tuple[float, float], z: tuple[float, float], front_x: float, hinge_left: bool,
               rng: np.random.Generator, color, style: str, thickness: float = 0.02,
-              inner: list[Primitive] | None = None, overlay=0.0) -> Part:
+              inner: list[Primitive] | None = None, overlay=0.0, hinge_wall: float = 0.0) -> Part:
     """A door hinged on a vertical edge, opening outward; ``hinge_left`` puts the hinge at +y.
 
-    ``overlay`` as for ``drawer``; the hinge sits on the panel's back edge.
+    ``overlay`` as for ``drawer``. The hinge sits on the panel's back edge; on the hinge
+    side the panel covers the whole wall (``hinge_wall`` thick), so that a door swung
+    past 90 degrees clears the wall's front edge.
     """
     oy0, oy1, oz0, oz1 = _margins(overlay)
+    if hinge_wall > 0:
+        oy0, oy1 = (oy0, hinge_wall - GAP) if hinge_left else (hinge_wall - GAP, oy1)
     y0, y1 = y[0] - oy0, y[1] + oy1
     z0, z1 = z[0] - oz0, z[1] + oz1
     xf = front_x + GAP

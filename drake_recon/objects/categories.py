@@ -112,11 +112,11 @@ def _storage(rng, variant):
     n_doors = 1 if layout == "nested" or W < 0.7 else int(rng.integers(1, 3))
     if n_doors == 1:
         hinge_left = bool(rng.random() < 0.5)
-        parts.append(b.side_door("door_0", yo, comp, D / 2, hinge_left, rng, next(colors), style, overlay=ov))
+        parts.append(b.side_door("door_0", yo, comp, D / 2, hinge_left, rng, next(colors), style, overlay=ov, hinge_wall=t))
     else:
         mid = (yo[0] + yo[1]) / 2
-        parts.append(b.side_door("door_0", (mid, yo[1]), comp, D / 2, True, rng, next(colors), style, overlay=(-b.GAP, ov, ov, ov)))
-        parts.append(b.side_door("door_1", (yo[0], mid), comp, D / 2, False, rng, next(colors), style, overlay=(ov, -b.GAP, ov, ov)))
+        parts.append(b.side_door("door_0", (mid, yo[1]), comp, D / 2, True, rng, next(colors), style, overlay=(-b.GAP, ov, ov, ov), hinge_wall=t))
+        parts.append(b.side_door("door_1", (yo[0], mid), comp, D / 2, False, rng, next(colors), style, overlay=(ov, -b.GAP, ov, ov), hinge_wall=t))
     if layout == "nested":
         # A drawer inside the compartment, set back so the door closes in front of it.
         z1 = floors[0] + min(0.2, 0.8 * (ceilings[0] - floors[0]))
@@ -199,7 +199,7 @@ def _refrigerator(rng, variant):
             bins += [b.box((xf - 0.07, yr[0] + 0.03, zb), (xf, yr[1] - 0.03, zb + 0.01)),
                      b.box((xf - 0.07, yr[0] + 0.03, zb + 0.01), (xf - 0.06, yr[1] - 0.03, zb + 0.06))]
         parts.append(b.side_door(f"door_{i}", yr, zr, D / 2, hinge_left, rng, next(colors), style, thickness=0.05, inner=bins,
-                                  overlay=t / 2 - b.GAP))
+                                  overlay=t / 2 - b.GAP, hinge_wall=t))
     return [_body(shell, contents)] + parts
 
 
@@ -217,7 +217,7 @@ def _microwave(rng, variant):
     rad = 0.42 * min(cavity_y[1] - cavity_y[0], D - t)
     plate = [Cylinder(center=(cx, cy, t + 0.012), radius=0.25 * rad, length=0.024, axis="z"),
              Cylinder(center=(cx, cy, t + 0.028), radius=rad, length=0.008, axis="z")]
-    door = b.side_door("door_0", cavity_y, (t, H - t), D / 2, True, rng, b.PART_COLORS[0], style, thickness=0.03, overlay=t / 2 - b.GAP)
+    door = b.side_door("door_0", cavity_y, (t, H - t), D / 2, True, rng, b.PART_COLORS[0], style, thickness=0.03, overlay=t / 2 - b.GAP, hinge_wall=t)
     return [_body(shell + knobs, plate)] + [door]
 
 
