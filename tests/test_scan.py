@@ -1,0 +1,108 @@
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from conftest import scan_with
+from drake_recon.errors import InputError
+from drake_recon.objects.categories import CATEGORIES
+from drake_recon.world import Scenario, build_world
+from perception.scanning import Scan, Scanner
+
+SCAN_CASES = [(c, 0) for c in CATEGORIES] + [(c, 1) for c in ("storage", "table", "refrigerator")]
+
+
+@pytest.mark.parametrize("category,seed", SCAN_CASES)
+def test_opening_a_part_reveals_interior_points(scanner_of, category, seed):
+    scanner = scanner_of(category, seed)
+    rest, _ = scan_with(scanner, {})
+    assert len(rest.points) == 8192
+    assert rest.interior.mean() < 0.005, "with every part closed the scan should see (almost) no interior"
+    for part in scanner.world.gt.moving_parts:
+        if part.behind:
+            continue
+        opened, _ = scan_with(scanner, {part.name: 1.0})
+        assert opened.interior.mean() > 0.05, f"opening {part.name} revealed nothing"
+        assert opened.interior.sum() > 20 * max(rest.interior.sum(), 1)
+
+
+@pytest.mark.parametrize("category,seed", [(c, 2) for c in CATEGORIES])
+def test_labels_agree_with_the_nearest_ground_truth_surface(scanner_of, category, seed):
+    scanner = scanner_of(category, seed, noise=False)
+    world = scanner.world
+    part = world.gt.moving_parts[0].name
+    scan, context = scan_with(scanner, {part: 0.7})
+    root = world.scenario.object_dir
+    samples, owner = [], []
+    for k, (p, X_WL) in enumerate(zip(world.gt.parts, world.link_poses(context))):
+        mesh = trimesh.util.concatenate([trimesh.load(f"{root}/{rel}", force="mesh") for rel in p.meshes])
+        mesh.apply_transform(X_WL)
+        pts, _ = trimesh.sample.sample_surface_even(mesh, 60000, seed=0)
+        samples.append(pts)
+        owner.append(np.full(len(pts), k))
+    _, nearest = cKDTree(np.concatenate(samples)).query(scan.points)
+    agree = np.concatenate(owner)[nearest] == scan.part_ids
+    assert agree.mean() > 0.97
+    assert set(np.unique(scan.part_ids)) >= {0, world.part_index(part)}
+
+
+def test_normals_face_the_cameras_and_noise_is_seeded(scanner_of):
+    scanner = scanner_of("microwave", 1)
+    a, _ = scan_with(scanner, {}, seed=3)
+    b, _ = scan_with(scanner, {}, seed=3)
+    c, _ = scan_with(scanner, {}, seed=4)
+    np.testing.assert_array_equal(a.points, b.points)
+    assert not np.array_equal(a.points, c.points)
+    assert np.allclose(np.linalg.norm(a.normals, axis=1), 1.0, atol=1e-4)
+    to_cam = a.camera_poses[:, None, :3, 3] - a.points[None]
+    facing = np.max(np.einsum("vnk,nk->vn", to_cam, a.normals), axis=0) > 0
+    assert facing.mean() > 0.99
+    assert len(a.camera_poses) == 3
+
+
+def test_noise_model_can_be_switched_off(scanner_of):
+    noisy, _ = scan_with(scanner_of("oven", 1), {})
+    clean, _ = scan_with(scanner_of("oven", 1, noise=False), {})
+    # A flat face is flatter without noise: compare the spread of points on the front plane.
+    def front_spread(s):
+        x = s.points[:, 0]
+        front = x > np.quantile(x, 0.98) - 0.004
+        return np.std(x[front])
+    assert front_spread(clean) < front_spread(noisy)
+
+
+def test_scan_round_trips_through_npz(scanner_of, tmp_path):
+    scan, _ = scan_with(scanner_of("trashcan", 1), {"lid_0": 1.0})
+    scan.save(tmp_path)
+    back = Scan.load(tmp_path / "scan.npz")
+    np.testing.assert_array_equal(back.points, scan.points)
+    np.testing.assert_array_equal(back.interior, scan.interior)
+    assert back.part_names == scan.part_names and back.joint_positions == pytest.approx(scan.joint_positions)
+    assert (tmp_path / "scan.ply").stat().st_size > 8192 * 12
+    pn = back.points_norm
+    assert pn.min() > -0.6 and pn.max() < 1.6
+
+
+def test_an_object_out_of_view_gives_an_empty_scan_error(object_dirs):
+    world = build_world(Scenario(object_dir=str(object_dirs("table", 1)), object_pose=[0.0, 0.0, -20.0, 0.0]))
+    with pytest.raises(InputError, match="empty scan"):
+        Scanner(world).scan(world.diagram.CreateDefaultContext(), np.random.default_rng(0))
+
+
+def test_object_placement_moves_the_ground_truth(object_dirs):
+    d = object_dirs("storage", 1)
+    base = build_world(Scenario(object_dir=str(d)))
+    moved = build_world(Scenario(object_dir=str(d), object_pose=[1.0, 2.0, 0.0, 90.0]))
+    j0, j1 = base.gt.moving_parts[0].joint, moved.gt.moving_parts[0].joint
+    R = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    np.testing.assert_allclose(j1.origin_world, R @ np.asarray(j0.origin_world) + [1.0, 2.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(j1.origin_norm, j0.origin_norm, atol=1e-6)
+    np.testing.assert_allclose(moved.gt.to_norm(np.array([j1.origin_world]))[0], j0.origin_norm, atol=1e-6)
+
+
+def test_open_fraction_out_of_range_is_rejected(scanner_of):
+    world = scanner_of("table", 1).world
+    with pytest.raises(InputError, match=r"\[0, 1\]"):
+        world.set_open_fractions(world.diagram.CreateDefaultContext(), {"drawer_0": 1.5})
+    with pytest.raises(InputError, match="static"):
+        world.set_open_fractions(world.diagram.CreateDefaultContext(), {"body": 0.5})
