@@ -13,13 +13,15 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common.yaml import yaml_load_typed
-from pydrake.geometry import MakeRenderEngineVtk, RenderEngineVtkParams, Role, SceneGraph
+from pydrake.geometry import (ClippingRange, ColorRenderCamera, DepthRange, DepthRenderCamera, MakeRenderEngineVtk,
+                              RenderCameraCore, RenderEngineVtkParams, Role, SceneGraph)
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
 from pydrake.systems.framework import Context, Diagram, DiagramBuilder
+from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
-from drake_recon.config import ScanConfig
+from drake_recon.config import CameraConfig, ScanConfig
 from drake_recon.errors import InputError
 from drake_recon.objects.export import JSON_NAME, SDF_NAME
 from drake_recon.objects.ground_truth import GroundTruth
@@ -46,6 +48,7 @@ class World:
     diagram: Diagram
     plant: object  # MultibodyPlant
     scene_graph: SceneGraph
+    camera: RgbdSensor  # the scanning camera; its pose and parent frame are context parameters
     gt: GroundTruth
     X_WO: np.ndarray  # object placement used in this world
     label_to_part: dict[int, int]  # render label value -> index into gt.parts
@@ -106,7 +109,12 @@ def build_world(scenario: Scenario) -> World:
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("body", instance), RigidTransform(X_WO))
     plant.Finalize()
     scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams(backend="EGL")))
+    camera = builder.AddNamedSystem("scan_camera", _rgbd_sensor(scenario.scan.camera))
+    builder.Connect(scene_graph.get_query_output_port(), camera.query_object_input_port())
 
+    builder.ExportOutput(camera.depth_image_32F_output_port(), "depth_image")
+    builder.ExportOutput(camera.label_image_output_port(), "label_image")
+    builder.ExportOutput(camera.color_image_output_port(), "color_image")
     builder.ExportOutput(scene_graph.get_query_output_port(), "query_object")
     builder.ExportOutput(plant.get_state_output_port(instance), "object_state")
     builder.ExportOutput(plant.get_body_poses_output_port(), "body_poses")
@@ -120,7 +128,15 @@ def build_world(scenario: Scenario) -> World:
         for gid in inspector.GetGeometries(plant.GetBodyFrameIdOrThrow(body.index()), Role.kPerception):
             label = inspector.GetPerceptionProperties(gid).GetProperty("label", "id")
             label_to_part[int(label)] = i
-    return World(diagram, plant, scene_graph, gt, X_WO, label_to_part, scenario)
+    return World(diagram, plant, scene_graph, camera, gt, X_WO, label_to_part, scenario)
+
+
+def _rgbd_sensor(cam: CameraConfig) -> RgbdSensor:
+    """An RGB-D camera on the world frame; the scanner (later the head) moves it through the context."""
+    core = RenderCameraCore(RENDERER, CameraInfo(cam.width, cam.height, np.deg2rad(cam.fov_y_deg)),
+                            ClippingRange(cam.near, cam.far), RigidTransform())
+    return RgbdSensor(SceneGraph.world_frame_id(), RigidTransform(), ColorRenderCamera(core),
+                      DepthRenderCamera(core, DepthRange(cam.near + 1e-3, cam.far - 1e-3)))
 
 
 def _replaced(gt: GroundTruth, X_WO: np.ndarray) -> GroundTruth:

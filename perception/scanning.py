@@ -14,15 +14,12 @@ from pathlib import Path
 
 import numpy as np
 import open3d as o3d
-from pydrake.geometry import (ClippingRange, ColorRenderCamera, DepthRange, DepthRenderCamera, RenderCameraCore,
-                              SceneGraph)
 from pydrake.math import RigidTransform
-from pydrake.systems.sensors import CameraInfo
 from scipy.spatial import cKDTree
 
 from drake_recon.config import ScanConfig
 from drake_recon.errors import InputError
-from drake_recon.world import RENDERER, World
+from drake_recon.world import World
 from perception.sampling import farthest_point_indices
 
 MIN_POINTS = 200  # a fused scan with fewer valid points is reported as empty
@@ -97,22 +94,17 @@ class Scanner:
     def __init__(self, world: World, config: ScanConfig | None = None):
         self.world = world
         self.config = config or world.scenario.scan
-        cam = self.config.camera
-        core = RenderCameraCore(RENDERER, CameraInfo(cam.width, cam.height, np.deg2rad(cam.fov_y_deg)),
-                                ClippingRange(cam.near, cam.far), RigidTransform())
-        self._depth_camera = DepthRenderCamera(core, DepthRange(cam.near + 1e-3, cam.far - 1e-3))
-        self._color_camera = ColorRenderCamera(core)
-        self._K = np.array([[core.intrinsics().focal_x(), core.intrinsics().center_x()],
-                            [core.intrinsics().focal_y(), core.intrinsics().center_y()]])
+        K = world.camera.default_depth_render_camera().core().intrinsics()
+        self._K = np.array([[K.focal_x(), K.center_x()], [K.focal_y(), K.center_y()]])
         self._dome: list[cKDTree | None] | None = None
 
     # --- rendering -------------------------------------------------------------------
     def render(self, context, X_WC: np.ndarray, rng: np.random.Generator | None) -> _View:
         """One depth + label view, back-projected to world points; noise when ``rng`` is given."""
-        query = self.world.diagram.GetOutputPort("query_object").Eval(context)
-        X = RigidTransform(X_WC)
-        depth = np.asarray(query.RenderDepthImage(self._depth_camera, SceneGraph.world_frame_id(), X).data, dtype=np.float32)[..., 0]
-        label = np.asarray(query.RenderLabelImage(self._color_camera, SceneGraph.world_frame_id(), X).data)[..., 0]
+        camera = self.world.camera
+        camera.SetX_PB(camera.GetMyMutableContextFromRoot(context), RigidTransform(X_WC))
+        depth = np.asarray(self.world.diagram.GetOutputPort("depth_image").Eval(context).data, dtype=np.float32)[..., 0]
+        label = np.asarray(self.world.diagram.GetOutputPort("label_image").Eval(context).data)[..., 0]
         part = _lookup(label, self.world.label_to_part)
         valid = np.isfinite(depth) & (part >= 0)
         v, u = np.nonzero(valid)
