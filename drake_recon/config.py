@@ -5,7 +5,6 @@ Stage-specific settings (cameras, noise) are small typed dataclasses that YAML c
 through ``pydrake.common.yaml.yaml_load_typed``.
 """
 
-from __future__ import annotations
 
 import dataclasses as dc
 
@@ -34,10 +33,9 @@ class NoiseConfig:
     """Depth noise of a structured-light sensor: sigma(z) = sigma0 + k * z^2, plus dropout."""
 
     enabled: bool = True
-    sigma0: float = 0.001  # m
-    k: float = 0.0015  # 1/m
+    sigma0: float = 0.0005  # m
+    k: float = 0.001  # 1/m
     dropout: float = 0.02  # share of valid pixels lost at random
-    seed: int = 0
 
 
 @dc.dataclass

@@ -6,7 +6,6 @@ single ``build_world`` that adds the plant, the scene graph, the renderer and th
 The robot (a later stage) is added to the same plant by ``build_world`` before Finalize.
 """
 
-from __future__ import annotations
 
 import dataclasses as dc
 from pathlib import Path
@@ -39,7 +38,7 @@ class Scenario:
     scan: ScanConfig = dc.field(default_factory=ScanConfig)
 
     @staticmethod
-    def load(path: str | Path, **overrides) -> "Scenario":
+    def load(path: "str | Path", **overrides) -> "Scenario":
         return dc.replace(yaml_load_typed(schema=Scenario, filename=str(path)), **overrides)
 
 

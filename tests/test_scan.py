@@ -106,3 +106,17 @@ def test_open_fraction_out_of_range_is_rejected(scanner_of):
         world.set_open_fractions(world.diagram.CreateDefaultContext(), {"drawer_0": 1.5})
     with pytest.raises(InputError, match="static"):
         world.set_open_fractions(world.diagram.CreateDefaultContext(), {"body": 0.5})
+
+
+def test_scenario_loads_from_yaml_with_drake_config_structs(tmp_path, object_dirs):
+    (tmp_path / "s.yaml").write_text(
+        f"plant:\n  time_step: 0.002\nobject_dir: {object_dirs('table', 1)}\nobject_pose: [0.5, 0, 0, 30]\n"
+        "scan:\n  noise:\n    enabled: false\n  camera:\n    width: 320\n    height: 240\n")
+    scenario = Scenario.load(tmp_path / "s.yaml")
+    assert scenario.plant.time_step == 0.002 and scenario.plant.discrete_contact_approximation == "sap"
+    assert scenario.scan.camera.width == 320 and not scenario.scan.noise.enabled
+    world = build_world(scenario)
+    assert world.plant.time_step() == 0.002
+    np.testing.assert_allclose(world.X_WO[:3, 3], [0.5, 0, 0])
+    image = world.diagram.GetOutputPort("depth_image").Eval(world.diagram.CreateDefaultContext())
+    assert (image.width(), image.height()) == (320, 240)
