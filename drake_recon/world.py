@@ -12,8 +12,9 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common.yaml import yaml_load_typed
-from pydrake.geometry import (ClippingRange, ColorRenderCamera, DepthRange, DepthRenderCamera, MakeRenderEngineVtk,
+from pydrake.geometry import (ClippingRange, CollisionFilterDeclaration, ColorRenderCamera, GeometrySet, DepthRange, DepthRenderCamera, MakeRenderEngineVtk,
                               RenderCameraCore, RenderEngineVtkParams, Role, SceneGraph)
+from pydrake.geometry import MeshcatVisualizer, MeshcatVisualizerParams
 from pydrake.math import RigidTransform, RotationMatrix
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import AddMultibodyPlant, MultibodyPlantConfig
@@ -21,6 +22,7 @@ from pydrake.systems.framework import Context, Diagram, DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from drake_recon.config import CameraConfig, ScanConfig
+from drake_recon.robot import ARM_JOINTS, BASE_JOINTS, CAMERA_FRAME, TUCKED_ARM, RobotConfig, SuctionCup, add_fetch
 from drake_recon.errors import InputError
 from drake_recon.objects.export import JSON_NAME, SDF_NAME
 from drake_recon.objects.ground_truth import GroundTruth
@@ -36,6 +38,7 @@ class Scenario:
     # Object placement override [x, y, z, yaw_deg]; empty keeps the object's default placement.
     object_pose: list[float] = dc.field(default_factory=list)
     scan: ScanConfig = dc.field(default_factory=ScanConfig)
+    robot: RobotConfig = dc.field(default_factory=RobotConfig)
 
     @staticmethod
     def load(path: "str | Path", **overrides) -> "Scenario":
@@ -52,6 +55,29 @@ class World:
     X_WO: np.ndarray  # object placement used in this world
     label_to_part: dict[int, int]  # render label value -> index into gt.parts
     scenario: Scenario
+    object_instance: object = None
+    robot: object = None  # the Fetch's model instance, when the scenario has the robot
+    suction: SuctionCup | None = None
+    visualizer: MeshcatVisualizer | None = None  # records the replay when the world has a Meshcat
+
+    def new_context(self) -> Context:
+        """A fresh context with the cup switched off (constraints start active in Drake)."""
+        context = self.diagram.CreateDefaultContext()
+        if self.suction is not None:
+            self.suction.reset(context)
+        return context
+
+    def camera_pose(self, context: Context) -> np.ndarray:
+        """X_WC of the scanning camera: on the head when there is a robot, else where it was put."""
+        if self.robot is None:
+            return self.camera.GetX_PB(self.camera.GetMyContextFromRoot(context)).GetAsMatrix4()
+        head = self.plant.GetFrameByName(CAMERA_FRAME, self.robot)
+        return head.CalcPoseInWorld(self.plant.GetMyContextFromRoot(context)).GetAsMatrix4()
+
+    @property
+    def object_bodies(self) -> dict:
+        """Body index -> part index, for the object's links."""
+        return {self.plant.GetBodyByName(p.link, self.object_instance).index(): i for i, p in enumerate(self.gt.parts)}
 
     def part_index(self, name: str) -> int:
         return [p.name for p in self.gt.parts].index(self.gt.part(name).name)
@@ -93,7 +119,8 @@ def pose_from_xyz_yaw(xyz_yaw: list[float]) -> np.ndarray:
     return RigidTransform(RotationMatrix.MakeZRotation(np.deg2rad(yaw)), [x, y, z]).GetAsMatrix4()
 
 
-def build_world(scenario: Scenario) -> World:
+def build_world(scenario: Scenario, meshcat=None) -> World:
+    """The diagram of ``scenario``; with a ``Meshcat``, a visualizer that can record a replay."""
     object_dir = Path(scenario.object_dir)
     if not (object_dir / SDF_NAME).is_file() or not (object_dir / JSON_NAME).is_file():
         raise InputError(f"{object_dir} holds no object (expected {SDF_NAME} and {JSON_NAME}); run `drake-recon generate` first")
@@ -106,11 +133,35 @@ def build_world(scenario: Scenario) -> World:
     plant, scene_graph = AddMultibodyPlant(scenario.plant, builder)
     instance = Parser(plant).AddModels(str(object_dir / SDF_NAME))[0]
     plant.WeldFrames(plant.world_frame(), plant.GetFrameByName("body", instance), RigidTransform(X_WO))
+    robot = suction = None
+    if scenario.robot.enabled:
+        robot = add_fetch(plant)
+        suction = SuctionCup(plant, robot, plant.GetBodyByName("body", instance), scenario.robot.suction)
+        _set_default_posture(plant, robot, scenario.robot.base_pose)
     plant.Finalize()
+    if robot is not None:  # primitives of a folded arm touch each other; the robot never collides with itself
+        geometries = GeometrySet()
+        for b in plant.GetBodyIndices(robot):
+            geometries.Add(plant.GetCollisionGeometriesForBody(plant.get_body(b)))
+        scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeWithin(geometries))
     scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams(backend="EGL")))
     camera = builder.AddNamedSystem("scan_camera", _rgbd_sensor(scenario.scan.camera))
     builder.Connect(scene_graph.get_query_output_port(), camera.query_object_input_port())
+    if robot is not None:
+        from planning.control import FetchController  # planning builds on the world, not the reverse
 
+        head = plant.GetFrameByName(CAMERA_FRAME, robot)
+        camera.set_default_parent_frame_id(plant.GetBodyFrameIdOrThrow(head.body().index()))
+        camera.set_default_X_PB(head.GetFixedPoseInBodyFrame())
+        controller = builder.AddNamedSystem("controller", FetchController())
+        builder.Connect(plant.get_state_output_port(robot), controller.state_port)
+        builder.Connect(controller.get_output_port(), plant.get_actuation_input_port(robot))
+        builder.ExportInput(controller.command_port, "robot_command")
+        builder.ExportOutput(plant.get_state_output_port(robot), "robot_state")
+
+    visualizer = None
+    if meshcat is not None:
+        visualizer = MeshcatVisualizer.AddToBuilder(builder, scene_graph, meshcat, MeshcatVisualizerParams(publish_period=0.05))
     builder.ExportOutput(camera.depth_image_32F_output_port(), "depth_image")
     builder.ExportOutput(camera.label_image_output_port(), "label_image")
     builder.ExportOutput(camera.color_image_output_port(), "color_image")
@@ -127,7 +178,16 @@ def build_world(scenario: Scenario) -> World:
         for gid in inspector.GetGeometries(plant.GetBodyFrameIdOrThrow(body.index()), Role.kPerception):
             label = inspector.GetPerceptionProperties(gid).GetProperty("label", "id")
             label_to_part[int(label)] = i
-    return World(diagram, plant, scene_graph, camera, gt, X_WO, label_to_part, scenario)
+    return World(diagram, plant, scene_graph, camera, gt, X_WO, label_to_part, scenario, instance, robot, suction, visualizer)
+
+
+def _set_default_posture(plant, robot, base_pose: list[float]) -> None:
+    x, y, yaw = base_pose
+    for name, value in zip(BASE_JOINTS, (x, y, np.deg2rad(yaw))):
+        plant.GetJointByName(name, robot).set_default_positions([value])
+    for name, value in zip(ARM_JOINTS, TUCKED_ARM):
+        plant.GetJointByName(name, robot).set_default_positions([value])
+    plant.GetJointByName("torso_lift_joint", robot).set_default_positions([0.2])
 
 
 def _rgbd_sensor(cam: CameraConfig) -> RgbdSensor:

@@ -99,10 +99,16 @@ class Scanner:
         self._dome: list[cKDTree | None] | None = None
 
     # --- rendering -------------------------------------------------------------------
-    def render(self, context, X_WC: np.ndarray, rng: np.random.Generator | None) -> _View:
-        """One depth + label view, back-projected to world points; noise when ``rng`` is given."""
+    def render(self, context, X_WC: np.ndarray | None, rng: np.random.Generator | None) -> _View:
+        """One depth + label view, back-projected to world points; noise when ``rng`` is given.
+
+        ``X_WC`` moves a free camera there; None takes the camera where it is (the head).
+        """
         camera = self.world.camera
-        camera.SetX_PB(camera.GetMyMutableContextFromRoot(context), RigidTransform(X_WC))
+        if X_WC is None:
+            X_WC = self.world.camera_pose(context)
+        else:
+            camera.SetX_PB(camera.GetMyMutableContextFromRoot(context), RigidTransform(X_WC))
         depth = np.asarray(self.world.diagram.GetOutputPort("depth_image").Eval(context).data, dtype=np.float32)[..., 0]
         label = np.asarray(self.world.diagram.GetOutputPort("label_image").Eval(context).data)[..., 0]
         part = _lookup(label, self.world.label_to_part)

@@ -1,0 +1,312 @@
+"""The executive: runs the robot in the Drake simulation, phase by phase, at 50 Hz.
+
+Approach (base placement, IK, a collision-checked joint path, a straight approach and the
+paper's extra press to seal the cup), the compliant pull with the paper's stop rule
+(rescan every t = 3 s, stop when consecutive scans differ by less than 1.5e-3 Chamfer),
+hold, push back along the recorded path, release and retreat. Everything it decides
+comes from the robot's own state and its head camera; ground truth is never read here.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import time
+
+import numpy as np
+from pydrake.systems.analysis import Simulator
+from scipy.spatial import cKDTree
+
+from drake_recon.config import PAPER
+from drake_recon.robot import ARM_JOINTS, BASE_JOINTS, HEAD_JOINTS, READY_ARM, TORSO_JOINT
+from drake_recon.world import World
+from perception.sampling import farthest_point_indices
+from perception.scanning import Scanner
+from planning.control import RobotCommand
+from planning.scene import JointPath, PlanningScene
+
+TICK = 0.02  # s, the executive's rate (the controller runs at the plant's step)
+WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
+
+
+@dc.dataclass
+class PullConfig:
+    approach_offset: float = 0.06  # m; pre-contact pose this far off the surface
+    approach_speed: float = 0.05  # m/s
+    pull_speed: float = 0.08  # m/s; the impedance target advances along the pull direction at this speed
+    lead: float = 0.05  # m; ...but never more than this ahead of the cup: k_along * lead stays under the cup limit
+    k_along: float = 500.0
+    k_across: float = 40.0
+    f_max: float = 60.0  # N; above the cup's holding limit, so a stuck part loses the cup
+    follow_gain: float = 0.15  # low-pass gain of the direction toward the measured cup velocity
+    min_speed: float = 0.01  # m/s; below this the direction is not updated (stall)
+    time_limit: float = 18.0  # s of simulated pulling
+    restore_speed: float = 0.08  # m/s along the recorded path
+    # Base poses tried in order: distance behind the action point and sideways offset (m).
+    # Standing to the side lets the pull sweep across the arm's workspace instead of folding it.
+    base_distances: tuple = (0.95, 0.8, 1.1, 0.65)
+    base_offsets: tuple = (0.0, 0.3, -0.3, 0.5, -0.5)
+    check_lengths: tuple = (0.1, 0.2, 0.3)  # m along the pull that must be reachable from the base
+
+
+@dc.dataclass
+class PullRecord:
+    ok: bool
+    reason: str
+    times: list = dc.field(default_factory=list)
+    cup_path: list = dc.field(default_factory=list)  # the cup tip in the world, from the robot's own kinematics
+    max_force: float = 0.0
+    n_rescans: int = 0
+    sim_s: float = 0.0
+
+
+class Executive:
+    def __init__(self, world: World, scene: PlanningScene, scanner: Scanner, rng: np.random.Generator,
+                 config: PullConfig | None = None, scale_norm: float = 1.0):
+        self.world, self.scene, self.scanner, self.rng = world, scene, scanner, rng
+        self.config = config or PullConfig()
+        self.scale_norm = scale_norm  # metres -> normalised units, from the robot's own scan C0
+        self.context = world.new_context()
+        self.simulator = Simulator(world.diagram, self.context)
+        self.simulator.Initialize()
+        self.command_port = world.diagram.GetInputPort("robot_command")
+        self.n = scene.n
+        self.q_ref = self.q().copy()
+        self._send(self.q_ref, np.zeros(self.n))
+        self.log: list[tuple[str, float]] = []
+
+    # --- state and commands ---------------------------------------------------------------
+    def q(self) -> np.ndarray:
+        return self.world.diagram.GetOutputPort("robot_state").Eval(self.context)[: self.n].copy()
+
+    def v(self) -> np.ndarray:
+        return self.world.diagram.GetOutputPort("robot_state").Eval(self.context)[self.n:].copy()
+
+    def cup(self) -> tuple[np.ndarray, np.ndarray]:
+        """Cup tip and axis from the robot's joint state (its own kinematics)."""
+        return self.scene.cup_pose(self.q())
+
+    def _send(self, q_ref, v_ref, **task) -> None:
+        self.command_port.FixValue(self.context, RobotCommand(np.asarray(q_ref, float), np.asarray(v_ref, float), **task))
+
+    def _step(self) -> None:
+        self.simulator.AdvanceTo(self.context.get_time() + TICK)
+
+    def now(self) -> float:
+        return self.context.get_time()
+
+    # --- free motion ----------------------------------------------------------------------
+    def run_path(self, jp: JointPath) -> None:
+        t0 = self.now()
+        while self.now() - t0 < jp.duration + 0.3:
+            q, v = jp.at(self.now() - t0 + TICK)
+            self.q_ref = q
+            self._send(q, v)
+            self._step()
+
+    def move_to(self, q_goal: np.ndarray) -> None:
+        self.scene.sync(self.world.joint_positions(self.context), self.q())
+        self.run_path(self.scene.plan_path(self.q(), q_goal))
+
+    def look_at(self, target: np.ndarray) -> None:
+        """Aim the head camera at a world point (pan/tilt from the base and torso pose)."""
+        q = self.q_ref.copy()
+        idx = self.scene.idx
+        x, y, th = (q[idx[j]] for j in BASE_JOINTS)
+        head = np.array([x, y, 0.0]) + _rotz(th) @ np.array([-0.086875 + 0.053125 + 0.14253, 0.0, 0.0])
+        rel = _rotz(th).T @ (np.asarray(target) - head)
+        z_head = 0.37743 + q[idx[TORSO_JOINT]] + 0.603 + 0.058
+        q[idx["head_pan_joint"]] = float(np.clip(np.arctan2(rel[1], rel[0]), -1.5, 1.5))
+        q[idx["head_tilt_joint"]] = float(np.clip(np.arctan2(z_head - target[2], np.hypot(rel[0], rel[1])), -0.7, 1.4))
+        self.q_ref = q
+
+    def settle(self, duration: float) -> None:
+        t0 = self.now()
+        while self.now() - t0 < duration:
+            self._send(self.q_ref, np.zeros(self.n))
+            self._step()
+
+    # --- approach -------------------------------------------------------------------------
+    def place_and_reach(self, point: np.ndarray, pull_dir: np.ndarray, path_check: np.ndarray) -> np.ndarray | None:
+        """A robot q with the cup ``approach_offset`` off ``point``, axis along -pull_dir, from a base
+        pose from which the intended pull (``path_check`` points) is reachable too; None if no pose works."""
+        c = self.config
+        self.scene.sync(self.world.joint_positions(self.context), self.q())
+        d = np.asarray(pull_dir, float)
+        dh = np.array([d[0], d[1], 0.0])
+        dh = dh / np.linalg.norm(dh) if np.linalg.norm(dh) > 0.2 else self._toward_robot(point)
+        side = np.array([-dh[1], dh[0], 0.0])
+        pre = point + c.approach_offset * d
+        seed = self.q()
+        for dist in c.base_distances:
+            for off in c.base_offsets:
+                base = point + dh * dist + side * off
+                yaw = float(np.arctan2(point[1] - base[1], point[0] - base[0]))
+                q_seed = seed.copy()
+                idx = self.scene.idx
+                q_seed[idx["base_x_joint"]], q_seed[idx["base_y_joint"]] = base[0], base[1]
+                q_seed[idx["base_theta_joint"]] = _unwrap_near(yaw, seed[idx["base_theta_joint"]])
+                for j, v in zip(ARM_JOINTS, READY_ARM):
+                    q_seed[idx[j]] = v
+                box = ((base[0] - 0.1, base[0] + 0.1), (base[1] - 0.1, base[1] + 0.1),
+                       (q_seed[idx["base_theta_joint"]] - 0.6, q_seed[idx["base_theta_joint"]] + 0.6))
+                q_pre = self.scene.solve_ik(pre, -d, q_seed, base_box=box)
+                if q_pre is None:
+                    continue
+                if self._follows(q_pre, path_check, -d):
+                    return q_pre
+        return None
+
+    def _follows(self, q_start: np.ndarray, points, cup_axis: np.ndarray, max_step: float = 0.6, margin: float = 0.08) -> bool:
+        """Whether the arm can follow ``points`` continuously from ``q_start`` with the base fixed:
+        warm-started IK, each solution close to the last and clear of the joint limits."""
+        q_prev = q_start
+        arm = [self.scene.idx[j] for j in ARM_JOINTS]
+        lo, hi = self.scene.q_lo[arm] + margin, self.scene.q_hi[arm] - margin
+        for p in points:
+            q = self.scene.solve_ik(p, cup_axis, q_prev, fix_base=True, angle_tol_deg=60.0, min_distance=0.0, q_nominal=q_prev)
+            if q is None or np.max(np.abs(q - q_prev)) > max_step or np.any(q[arm] < lo) or np.any(q[arm] > hi):
+                return False
+            q_prev = q
+        return True
+
+    def _toward_robot(self, point) -> np.ndarray:
+        q = self.q()
+        b = np.array([q[self.scene.idx["base_x_joint"]], q[self.scene.idx["base_y_joint"]], 0.0])
+        v = b - np.array([point[0], point[1], 0.0])
+        return v / np.linalg.norm(v)
+
+    def approach_and_seal(self, point: np.ndarray, pull_dir: np.ndarray) -> str | None:
+        """Straight approach from the pre-contact pose and the paper's extra press of PAPER.press_depth
+        past the surface; then the cup seals if it touches a surface. Returns the attached body or None."""
+        c = self.config
+        d = np.asarray(pull_dir, float)
+        start, _ = self.cup()
+        goal = point - PAPER.press_depth * d
+        length = float(np.linalg.norm(goal - start))
+        t0 = self.now()
+        while self.now() - t0 < length / c.approach_speed + 0.5:
+            s = min((self.now() - t0) * c.approach_speed / max(length, 1e-6), 1.0)
+            self._send(self.q_ref, np.zeros(self.n), cup_target=start + s * (goal - start), pull_dir=d,
+                       k_along=600.0, k_across=600.0, f_max=25.0)
+            self._step()
+        query = self.world.diagram.GetOutputPort("query_object").Eval(self.context)
+        return self.world.suction.try_attach(self.context, query, self.world.object_bodies)
+
+    # --- pull -----------------------------------------------------------------------------
+    def head_cloud(self) -> np.ndarray:
+        """One head-camera view of the object (robot pixels dropped by self-filtering), normalised units."""
+        view = self.scanner.render(self.context, None, self.rng)
+        pts = view.points
+        if len(pts) > 4096:
+            pts = pts[farthest_point_indices(pts, 4096, self.rng)]
+        return pts * self.scale_norm
+
+    def pull(self, pull_dir: np.ndarray) -> PullRecord:
+        c = self.config
+        suction = self.world.suction
+        d = np.asarray(pull_dir, float) / np.linalg.norm(pull_dir)
+        rec = PullRecord(ok=False, reason="")
+        ref, _ = self.cup()
+        last_cloud = self.head_cloud()
+        t0 = self.now()
+        next_scan = t0 + PAPER.rescan_period_s
+        while True:
+            p, _ = self.cup()
+            rec.times.append(self.now() - t0)
+            rec.cup_path.append(p.tolist())
+            if len(rec.cup_path) > WINDOW:
+                # The motion itself steers the pull (DESIGN.md section 8), from the displacement over a
+                # short window and only while the part moves forward: a stalled or recoiling part must
+                # not turn the direction around.
+                disp = p - np.asarray(rec.cup_path[-WINDOW - 1])
+                speed = float(np.linalg.norm(disp)) / (WINDOW * TICK)
+                if speed > c.min_speed and np.dot(disp, d) > 0:
+                    d = d + c.follow_gain * (disp / np.linalg.norm(disp) - d)
+                    d /= np.linalg.norm(d)
+            # Advance the reference along d, relax it across d toward the cup, cap its lead.
+            ref = ref + c.pull_speed * TICK * d
+            off = p - ref
+            ref = ref + 0.2 * (off - np.dot(off, d) * d)
+            ref = ref - max(np.dot(ref - p, d) - c.lead, 0.0) * d
+            self._send(self.q_ref, np.zeros(self.n), cup_target=ref, pull_dir=d, k_along=c.k_along,
+                       k_across=c.k_across, f_max=c.f_max)
+            self._step()
+            force = suction.holding_force(self.context)
+            rec.max_force = max(rec.max_force, force)
+            if force > suction.config.max_force:
+                suction.release(self.context)
+                rec.reason = f"suction lost at {force:.0f} N"
+                break
+            if self.now() >= next_scan:
+                cloud = self.head_cloud()
+                rec.n_rescans += 1
+                next_scan += PAPER.rescan_period_s
+                if chamfer(cloud, last_cloud) < PAPER.stop_chamfer:
+                    rec.ok, rec.reason = True, "stopped moving (consecutive scans agree)"
+                    break
+                last_cloud = cloud
+            if self.now() - t0 > c.time_limit:
+                rec.ok, rec.reason = True, "time limit"
+                break
+        rec.sim_s = self.now() - t0
+        return rec
+
+    def hold_here(self) -> None:
+        """Hold the cup where it is (the part stays open while the opened state is scanned)."""
+        p, _ = self.cup()
+        self._hold_target = p
+        self._send(self.q_ref, np.zeros(self.n), cup_target=p, pull_dir=np.array([1.0, 0, 0]), k_along=800.0, k_across=800.0, f_max=60.0)
+
+    def push_back(self, cup_path: np.ndarray, overshoot: float = 0.015) -> None:
+        """Drive the cup back along the recorded path, then a little past its start to seat the part."""
+        c = self.config
+        path = np.asarray(cup_path)[::-1]
+        end_dir = path[-1] - path[max(len(path) - 5, 0)]
+        if np.linalg.norm(end_dir) > 1e-6:
+            path = np.vstack([path, path[-1] + overshoot * end_dir / np.linalg.norm(end_dir)])
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(seg)])
+        t0 = self.now()
+        while True:
+            along = (self.now() - t0) * c.restore_speed
+            target = np.array([np.interp(min(along, s[-1]), s, path[:, k]) for k in range(3)])
+            self._send(self.q_ref, np.zeros(self.n), cup_target=target, pull_dir=np.array([1.0, 0, 0]),
+                       k_along=700.0, k_across=700.0, f_max=35.0)
+            self._step()
+            if along > s[-1] + 0.05:
+                break
+
+    def release_and_retreat(self) -> None:
+        self.world.suction.release(self.context)
+        p, axis = self.cup()
+        t0 = self.now()
+        while self.now() - t0 < 1.5:
+            target = p - axis * min((self.now() - t0) * 0.1, 0.1)
+            self._send(self.q_ref, np.zeros(self.n), cup_target=target, pull_dir=np.array([1.0, 0, 0]), k_along=600.0, k_across=600.0)
+            self._step()
+        self.q_ref = self.q()
+        self.settle(0.2)
+
+    def timed(self, label: str, fn, *args):
+        t0 = time.perf_counter()
+        out = fn(*args)
+        self.log.append((label, time.perf_counter() - t0))
+        return out
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    """The paper's CD: mean squared nearest-neighbour distance a->b plus b->a."""
+    if len(a) == 0 or len(b) == 0:
+        return np.inf
+    da, _ = cKDTree(b).query(a)
+    db, _ = cKDTree(a).query(b)
+    return float(np.mean(da**2) + np.mean(db**2))
+
+
+def _rotz(th: float) -> np.ndarray:
+    c, s = np.cos(th), np.sin(th)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
+def _unwrap_near(angle: float, ref: float) -> float:
+    return ref + (angle - ref + np.pi) % (2 * np.pi) - np.pi

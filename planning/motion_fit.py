@@ -1,0 +1,109 @@
+"""Motion acquisition (loop step 5): a joint from the gripper's own trajectory.
+
+20 uniformly spaced samples; a least-squares line and a circle (plane fit, then a circle
+in the plane), both with a robust (soft-L1) loss against the controller's and the cup's
+jitter. A circle radius above T_r (normalised units) means the part translated.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from drake_recon.config import PAPER
+
+CIRCLE_GAIN = 0.5  # the circle's residual must be below this share of the line's
+
+
+@dc.dataclass
+class FittedMotion:
+    """The motion M = (x, y, z, u, v, w) plus its type, in the world frame (metres, radians)."""
+
+    type: str  # "revolute" or "prismatic"
+    origin: np.ndarray  # a point on the axis
+    direction: np.ndarray  # unit axis; positive motion is the observed opening
+    range: float  # angle (rad) or length (m) from start to end
+    residual: float  # RMS distance of the samples to the fitted curve (m)
+    radius: float  # fitted circle radius (m); inf for a line
+
+    def vector(self) -> np.ndarray:
+        """The 7-d motion vector of the networks: (type, origin, direction); type 1 revolute, 0 prismatic."""
+        return np.concatenate([[1.0 if self.type == "revolute" else 0.0], self.origin, self.direction])
+
+    def to_dict(self) -> dict:
+        return {"type": self.type, "origin": self.origin.tolist(), "direction": self.direction.tolist(),
+                "range": float(self.range), "residual": float(self.residual), "radius": float(self.radius)}
+
+
+def resample(path: np.ndarray, n: int = PAPER.n_fit_samples) -> np.ndarray:
+    """``n`` samples uniformly spaced by arc length along a recorded path (T, 3)."""
+    seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] <= 0:
+        raise ValueError("the gripper did not move: nothing to fit")
+    t = np.linspace(0.0, s[-1], n)
+    return np.column_stack([np.interp(t, s, path[:, k]) for k in range(3)])
+
+
+def fit_motion(path: np.ndarray, scale_norm: float) -> FittedMotion:
+    """Fit a recorded gripper path (world frame, metres); ``scale_norm`` converts metres to normalised units."""
+    p = resample(np.asarray(path, float))
+    line = _fit_line(p)
+    circle = _fit_circle(p)
+    # The paper's radius rule, plus: a circle must explain the path clearly better than a
+    # line, or a slightly sagging straight pull would pass for a wide arc.
+    if circle is None or circle.radius * scale_norm > PAPER.T_r or circle.residual > CIRCLE_GAIN * line.residual:
+        return line
+    return circle
+
+
+def _fit_line(p: np.ndarray) -> FittedMotion:
+    c = p.mean(0)
+    d = np.linalg.svd(p - c)[2][0]
+    if np.dot(p[-1] - p[0], d) < 0:
+        d = -d
+    proj = (p - c) @ d
+    res = np.linalg.norm((p - c) - np.outer(proj, d), axis=1)
+    return FittedMotion("prismatic", c + d * proj[0], d, float(proj[-1] - proj[0]), float(np.sqrt(np.mean(res**2))), np.inf)
+
+
+def _fit_circle(p: np.ndarray) -> FittedMotion | None:
+    c = p.mean(0)
+    _, sv, vt = np.linalg.svd(p - c)
+    e1, e2, n = vt
+    uv = np.column_stack([(p - c) @ e1, (p - c) @ e2])
+    # Algebraic (Kasa) fit as the start, then a geometric fit with a soft-L1 loss.
+    A = np.column_stack([2 * uv, np.ones(len(uv))])
+    sol, *_ = np.linalg.lstsq(A, (uv**2).sum(1), rcond=None)
+    x0 = np.array([sol[0], sol[1], np.sqrt(max(sol[2] + sol[0] ** 2 + sol[1] ** 2, 1e-12))])
+    if not np.all(np.isfinite(x0)) or x0[2] > 1e3:
+        return None
+    r = least_squares(lambda x: np.hypot(uv[:, 0] - x[0], uv[:, 1] - x[1]) - x[2], x0, loss="soft_l1", f_scale=0.002)
+    cu, cv, radius = r.x
+    center = c + cu * e1 + cv * e2
+    a0 = np.arctan2(uv[0, 1] - cv, uv[0, 0] - cu)
+    angles = np.unwrap(np.arctan2(uv[:, 1] - cv, uv[:, 0] - cu) - a0)
+    axis = n if angles[-1] > 0 else -n  # right-handed about the axis: positive angle opens
+    res = np.hypot(uv[:, 0] - cu, uv[:, 1] - cv) - radius
+    # Residual of the plane fit too: a circle fit is only as good as the path is planar.
+    off = (p - c) @ n
+    rms = float(np.sqrt(np.mean(res**2 + off**2)))
+    return FittedMotion("revolute", center, axis, float(abs(angles[-1])), rms, float(abs(radius)))
+
+
+def axis_errors(fit_origin, fit_dir, true_origin, true_dir, revolute: bool, scale_norm: float) -> dict:
+    """E_mo^dir = 1 - |cos| (x1e2) with the angle in degrees; E_mo^pos = line-line distance (x1e2, normalised)."""
+    a, b = np.asarray(fit_dir, float), np.asarray(true_dir, float)
+    cos = abs(float(np.dot(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    out = {"E_mo_dir": (1 - min(cos, 1.0)) * 100, "angle_deg": float(np.degrees(np.arccos(min(cos, 1.0))))}
+    if revolute:
+        w = np.asarray(fit_origin, float) - np.asarray(true_origin, float)
+        cr = np.cross(a, b)
+        if np.linalg.norm(cr) < 1e-9:
+            dist = np.linalg.norm(np.cross(w, b)) / np.linalg.norm(b)
+        else:
+            dist = abs(np.dot(w, cr)) / np.linalg.norm(cr)
+        out["E_mo_pos"] = float(dist * scale_norm * 100)
+    return out
