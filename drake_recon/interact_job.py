@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from drake_recon.config import PAPER
 from drake_recon.objects.ground_truth import GroundTruth, PartTruth
@@ -28,6 +29,7 @@ from planning.scene import PlanningScene
 
 MAX_ATTEMPTS = 3  # actions per part before it is reported as failed
 MIN_OPENED = 0.1  # share of the joint range a successful pull opens at least
+CUP_PATCH = 0.025  # m; radius of the flat patch a 40 mm cup needs to seal
 
 
 @dc.dataclass
@@ -37,11 +39,29 @@ class Action:
     score: float
 
 
+def sealable(points: np.ndarray, normals: np.ndarray, radius: float = CUP_PATCH) -> np.ndarray:
+    """Points where a suction cup can seal: a flat patch of the cup's size around them (so not on
+    a handle bar, an edge or a corner), judged from the scan alone."""
+    tree = cKDTree(points)
+    ok = np.zeros(len(points), bool)
+    for i, nb in enumerate(tree.query_ball_point(points, radius)):
+        if len(nb) < 4:  # 8,192 points leave ~1.5 cm between neighbours
+            continue
+        n = normals[i]
+        flat = np.abs((points[nb] - points[i]) @ n) < 0.01  # the depth noise is a few mm; a handle stands 3-5 cm off
+        ok[i] = np.mean((normals[nb] @ n > 0.8) & flat) > 0.85
+    return ok
+
+
 def oracle_actions(scan: Scan, gt: GroundTruth, part_index: int, rng: np.random.Generator, n_dirs: int = 10) -> list[Action]:
     """Candidate pulls on one part, best first, from ground truth (the oracle's only use of it)."""
     part = gt.parts[part_index]
     sel = (scan.part_ids == part_index) & ~scan.interior
     pts, nrm = scan.points[sel], scan.normals[sel]
+    if len(pts) == 0:
+        return []
+    flat = sealable(pts, nrm)
+    pts, nrm = pts[flat], nrm[flat]
     if len(pts) == 0:
         return []
     mean_n = nrm.mean(0)

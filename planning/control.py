@@ -2,8 +2,8 @@
 
 Free motion: joint PD plus gravity compensation toward a joint reference. Pull: a
 Cartesian impedance at the cup tip through the Jacobian transpose (stiff along the pull,
-soft across it, force capped), gravity compensation and a null-space posture term; base,
-torso and head stay on their joint references. The executive (planning/executive.py)
+soft across it, force capped) and gravity compensation; base, torso and head stay on
+their joint references. The executive (planning/executive.py)
 updates the reference at 50 Hz through the abstract ``command`` input port.
 """
 
@@ -81,10 +81,8 @@ class FetchController(LeafSystem):
             norm = np.linalg.norm(F)
             if norm > cmd.f_max:
                 F *= cmd.f_max / norm
-            # Null-space posture: joint PD projected so it does not disturb the cup force.
-            Jpinv = np.linalg.pinv(Ja)
-            null = np.eye(len(self.arm)) - Ja.T @ Jpinv.T
-            posture = 0.05 * joint[self.arm]
-            tau[self.arm] += Ja.T @ F + null @ posture
+            # No null-space posture term: a kinematic null-space projection is not dynamically
+            # consistent, and its leak pressed the cup across the part's path (up to 40 N, measured).
+            tau[self.arm] += Ja.T @ F
         u = np.clip(tau[self.act_dof], -self.effort, self.effort)
         output.SetFromVector(u)

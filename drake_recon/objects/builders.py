@@ -12,6 +12,7 @@ import numpy as np
 from drake_recon.objects.model import Box, Cylinder, Joint, Part, Primitive
 
 GAP = 0.003  # m, clearance between a moving part and the body
+PANEL_DENSITY = 600.0  # kg/m^3, as the SDF writer's inertias
 HANDLE_STYLES = ("bar", "knob", "lip", "pull")
 
 BODY_COLOR = (0.78, 0.72, 0.62)
@@ -126,7 +127,12 @@ def side_door(name: str, y: tuple[float, float], z: tuple[float, float], front_x
 
 def bottom_door(name: str, y: tuple[float, float], z: tuple[float, float], front_x: float,
                 rng: np.random.Generator, color, style: str, thickness: float = 0.03, overlay=0.0) -> Part:
-    """A door hinged on its bottom edge, opening downward (dishwasher, oven); ``overlay`` as for ``drawer``."""
+    """A door hinged on its bottom edge, opening downward (dishwasher, oven); ``overlay`` as for ``drawer``.
+
+    The hinge runs along the panel's front-bottom edge, so the panel's weight sits behind it
+    and holds the closed door shut, as a latch would; once open, a spring balances most of
+    the door's weight, as in a real dishwasher or oven, so it does not drop.
+    """
     oy0, oy1, oz0, oz1 = _margins(overlay)
     y0, y1 = y[0] - oy0, y[1] + oy1
     z0, z1 = z[0] - oz0, z[1] + oz1
@@ -134,9 +140,10 @@ def bottom_door(name: str, y: tuple[float, float], z: tuple[float, float], front
     hl = min(0.6 * (y1 - y0), 0.45)
     groups = {"panel": [box((xf, y0, z0), (xf + thickness, y1, z1))],
               "handle": handle(style, xf + thickness, ((y0 + y1) / 2, z1 - 0.06), vertical=False, length=hl)}
-    joint = Joint("revolute", origin=(xf, (y0 + y1) / 2, z0), axis=(0.0, 1.0, 0.0), lower=0.0,
+    mass = PANEL_DENSITY * thickness * (y1 - y0) * (z1 - z0)
+    joint = Joint("revolute", origin=(xf + thickness, (y0 + y1) / 2, z0), axis=(0.0, 1.0, 0.0), lower=0.0,
                   upper=float(rng.uniform(1.4, 1.57)), damping=float(rng.uniform(0.5, 2.0)),
-                  friction=float(rng.uniform(0.1, 0.4)))
+                  friction=float(rng.uniform(0.1, 0.4)), spring=0.9 * mass * 9.81 * (z1 - z0) / 2)
     return Part(name, "door", groups, color, joint)
 
 

@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from drake_recon.objects.builders import CONTENT_COLOR, HANDLE_COLOR
+from drake_recon.objects.builders import CONTENT_COLOR, HANDLE_COLOR, PANEL_DENSITY
 from drake_recon.objects.ground_truth import GroundTruth, ground_truth_of
 from drake_recon.objects.model import ArticulatedObject, Box, Cylinder, Part
 
-DENSITY = 600.0  # kg/m^3, wood and sheet-metal panels on average
+DENSITY = PANEL_DENSITY  # kg/m^3, wood and sheet-metal panels on average
 SDF_NAME, JSON_NAME = "object.sdf", "object.json"
 
 
@@ -101,6 +101,9 @@ def _joint(part: Part) -> ET.Element:
     dyn = ET.SubElement(axis, "dynamics")
     _sub(dyn, "damping", f"{j.damping:.6g}")
     _sub(dyn, "friction", f"{j.friction:.6g}")
+    if j.spring > 0:
+        _sub(dyn, "spring_reference", "0")
+        _sub(dyn, "spring_stiffness", f"{j.spring:.6g}")
     return joint
 
 

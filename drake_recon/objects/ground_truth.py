@@ -33,6 +33,7 @@ class JointTruth:
     range_norm: float  # rad, or length in normalised units
     damping: float
     friction: float
+    spring: float
 
 
 @dc.dataclass
@@ -115,7 +116,8 @@ def ground_truth_of(obj: ArticulatedObject, mesh_files: dict[str, list[str]], sp
             rng = j.upper - j.lower
             jt = JointTruth(name=f"{p.name}_joint", type=j.type, parent=j.parent, origin_world=_r(o_w), direction_world=_r(d_w),
                             origin_norm=_r(o_n), direction_norm=_r(d_w), lower=_f(j.lower), upper=_f(j.upper), range=_f(rng),
-                            range_norm=_f(rng if j.type == "revolute" else rng * s), damping=_f(j.damping), friction=_f(j.friction))
+                            range_norm=_f(rng if j.type == "revolute" else rng * s), damping=_f(j.damping), friction=_f(j.friction),
+                            spring=_f(j.spring))
         parts.append(PartTruth(name=p.name, link=p.name, kind=p.kind, meshes=mesh_files[p.name], joint=jt, behind=p.behind))
     return GroundTruth(format=FORMAT, category=obj.category, seed=obj.seed, split=split, variant=obj.variant, source=obj.source,
                        object_scale=_f(obj.scale), X_WO=[_r(r) for r in X_WO], T_NW=[_r(r) for r in T_NW],

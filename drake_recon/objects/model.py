@@ -57,6 +57,7 @@ class Joint:
     upper: float
     damping: float  # N s/m or N m s/rad
     friction: float  # N or N m; recorded in the ground truth (Drake's SDF parser ignores it)
+    spring: float = 0.0  # N m/rad about the closed position: a counterbalance for doors that fall open
     parent: str = "body"
 
 
