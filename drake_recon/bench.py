@@ -7,6 +7,7 @@ exists, stands beside ours in the table. Later stages register here.
 from __future__ import annotations
 
 import json
+import multiprocessing
 import shlex
 import statistics
 import sys
@@ -23,6 +24,7 @@ from drake_recon.world import Scenario, build_world
 from perception.scanning import Scanner
 
 SCAN_TARGET_S = 1.0
+WORKERS = 2  # the machine's cores
 
 
 def bench_scan(split: str, per_category: int, work: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
@@ -74,7 +76,53 @@ def bench_scan(split: str, per_category: int, work: Path) -> tuple[dict, list[tu
     return figures, rows
 
 
-STAGES = {"scan": bench_scan}
+def _interact_one(job: tuple[str, int, str]) -> tuple[str, int, dict]:
+    from drake_recon.interact_job import interact
+    from drake_recon.objects.source import ObjectSource
+
+    category, seed, work = job
+    report = interact(ObjectSource(category=category, seed=seed), Path(work) / f"{category}_{seed}", seed=seed, replay=False, quiet=True)
+    return category, seed, report
+
+
+def bench_robot(split: str, per_category: int, work: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
+    """The oracle interaction loop over held-out objects, two worker processes."""
+    jobs = [(c, s, str(work)) for c in CATEGORIES for s in seeds_of(split, per_category)]
+    with multiprocessing.get_context("spawn").Pool(WORKERS) as pool:
+        reports = list(tqdm(pool.imap_unordered(_interact_one, jobs), total=len(jobs), desc="bench robot", unit="object", file=sys.stderr))
+    parts = {c: [] for c in CATEGORIES}
+    for category, _, report in reports:
+        parts[category] += [p for p in report["parts"] if not p.get("skipped")]
+
+    def summary(ps):
+        ok = [p for p in ps if p["success"]]
+        return {"n_parts": len(ps), "success_rate": len(ok) / len(ps) if ps else float("nan"),
+                "E_mo_dir": _mean([p["errors"]["E_mo_dir"] for p in ok]),
+                "E_mo_pos": _mean([p["errors"]["E_mo_pos"] for p in ok if "E_mo_pos" in p["errors"]]),
+                "angle_deg": _mean([p["errors"]["angle_deg"] for p in ok]),
+                "opened_fraction": _mean([p["opened_fraction"] for p in ps]),
+                "type_correct": _mean([float(p["type_correct"]) for p in ok]),
+                "restored": _mean([float(p["restored"]) for p in ok]),
+                "wall_s_per_part": _mean([p["timing"]["total_s"] for p in ps])}
+
+    figures = summary([p for ps in parts.values() for p in ps])
+    figures["oracle"] = True
+    figures["per_category"] = {c: summary(ps) for c, ps in parts.items() if ps}
+    paper = {"E_mo_dir": "2.00 (Ditto 9.68)", "E_mo_pos": "1.13 (Ditto 5.21)"}
+    target = {"success_rate": ">= 0.95", "E_mo_dir": "<= 0.05", "E_mo_pos": "<= 0.5", "wall_s_per_part": "< 20"}
+    rows = [(k, f"{figures[k]:.4f}", paper.get(k, "-"), target.get(k, "")) for k in
+            ("success_rate", "E_mo_dir", "E_mo_pos", "angle_deg", "opened_fraction", "type_correct", "restored", "wall_s_per_part")]
+    rows += [(f"{c}: success / E_mo_dir / E_mo_pos / opened", f"{v['success_rate']:.2f} / {v['E_mo_dir']:.4f} / {v['E_mo_pos']:.4f} / "
+              f"{v['opened_fraction']:.2f}", "-", "") for c, v in figures["per_category"].items()]
+    rows.append(("actions", "ORACLE: chosen from ground truth", "", ""))
+    return figures, rows
+
+
+def _mean(xs) -> float:
+    return float(np.mean(xs)) if xs else float("nan")
+
+
+STAGES = {"scan": bench_scan, "robot": bench_robot}
 
 
 def run_bench(stage: str, split: str, per_category: int, out: Path) -> dict:

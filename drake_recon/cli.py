@@ -65,6 +65,14 @@ def cmd_scan(args) -> None:
                 n_points=args.points)
 
 
+def cmd_interact(args) -> None:
+    from drake_recon.interact_job import interact
+
+    if not args.oracle:
+        raise InputError("interact needs --oracle for now: the learned action selection comes with the interaction issue")
+    interact(_source(args), Path(args.out), seed=args.noise_seed, replay=not args.no_replay, quiet=args.quiet)
+
+
 def cmd_bench(args) -> None:
     from drake_recon.bench import run_bench
 
@@ -95,8 +103,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_scan)
 
+    p = sub.add_parser("interact", help="open every movable part with the Fetch and fit its joint")
+    _object_args(p)
+    p.add_argument("--oracle", action="store_true", help="choose the actions from ground truth (said in the output)")
+    p.add_argument("--noise-seed", type=int, default=0, help="seed of the depth noise and the localisation error")
+    p.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay (replay.html)")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_interact)
+
     p = sub.add_parser("bench", help="measure a stage over held-out objects; writes STAGE.json and STAGE.md")
-    p.add_argument("stage", choices=("scan",))
+    p.add_argument("stage", choices=("scan", "robot"))
     p.add_argument("--split", choices=("train", "test"), default="test")
     p.add_argument("--per-category", type=int, default=3)
     p.add_argument("--out", required=True)
