@@ -90,11 +90,8 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
     say(f"ORACLE MODE: actions are chosen from ground truth (part labels and joints); {source.describe()}")
     rng = np.random.default_rng(seed)
 
-    # C0: the rest scan (three free views; the robot's own scan of it follows in a later issue).
-    c0_world = build_world(Scenario(object_dir=str(object_dir)))
-    c0 = Scanner(c0_world).scan(c0_world.new_context(), rng)
-    lo, hi = c0.points.min(0), c0.points.max(0)
-    scale_norm = 1.0 / float(np.max(hi - lo))  # the robot's own normalisation, from its scan
+    # Ground-truth interior flags need the visibility dome, which only a free camera can fly.
+    dome = Scanner(build_world(Scenario(object_dir=str(object_dir)))).prepare_ground_truth()
 
     scenario = Scenario(object_dir=str(object_dir))
     scenario.robot.enabled = True
@@ -106,10 +103,16 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
         meshcat = Meshcat()
     world = build_world(scenario, meshcat=meshcat)
     scene = PlanningScene(world)
-    exe = Executive(world, scene, Scanner(world), rng, pull, scale_norm=scale_norm)
+    exe = Executive(world, scene, Scanner(world, dome=dome), rng, pull)
     visualizer = world.visualizer
     if visualizer is not None:
         visualizer.StartRecording(False)
+    say("scanning the object at rest (C0) with the head camera from three viewpoints")
+    t0 = time.perf_counter()
+    c0 = exe.scan_object()
+    scan_s = time.perf_counter() - t0
+    lo, hi = c0.points.min(0), c0.points.max(0)
+    exe.scale_norm = 1.0 / float(np.max(hi - lo))  # the robot's own normalisation, from its scan
 
     results = []
     for k, part in enumerate(gt.parts):
@@ -140,6 +143,8 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
         "opened_fraction": _mean([r["opened_fraction"] for r in done]),
         "wall_s_per_part": _mean([r["timing"]["total_s"] for r in done]),
         "wall_s": time.perf_counter() - t_start,
+        "scan_c0_s": scan_s,
+        "localisation_sigma": {"xy_m": scenario.robot.localisation_sigma_xy, "yaw_deg": scenario.robot.localisation_sigma_yaw_deg},
         "parts": results,
     }
     (out / "interact.json").write_text(json.dumps(report, indent=1, default=_jsonable) + "\n")
@@ -162,13 +167,11 @@ def _interact_part(exe: Executive, world: World, gt: GroundTruth, part: PartTrut
         attempts.append(entry)
         ta = time.perf_counter()
         path_check = [action.point + action.direction * length for length in exe.config.check_lengths]
-        q_pre = exe.place_and_reach(action.point, action.direction, path_check)
-        if q_pre is None:
+        if not exe.reach_action(action.point, action.direction, path_check, c0):
             entry["result"] = "unreachable: no base pose reaches the approach and the pull"
             candidates = _drop_near(candidates, action)
             say(f"  attempt {attempt + 1}: {entry['result']}")
             continue
-        exe.move_to(q_pre)
         body = exe.approach_and_seal(action.point, action.direction)
         timing["approach_s"] = time.perf_counter() - ta
         if body is None:

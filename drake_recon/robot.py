@@ -37,7 +37,8 @@ class SuctionConfig:
 @dc.dataclass
 class RobotConfig:
     enabled: bool = False
-    base_pose: list[float] = dc.field(default_factory=lambda: [2.2, 0.0, 180.0])  # x, y, yaw_deg
+    # Where the robot starts, facing the object: its head camera takes the first view from here.
+    base_pose: list[float] = dc.field(default_factory=lambda: [2.8, 0.0, 180.0])  # x, y, yaw_deg
     # Localisation error of the base (seeded): the robot believes it stands elsewhere.
     localisation_sigma_xy: float = 0.03  # m
     localisation_sigma_yaw_deg: float = 1.0

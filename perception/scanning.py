@@ -81,9 +81,11 @@ def look_at(eye, target) -> np.ndarray:
 
 
 @dc.dataclass
-class _View:
-    clean: np.ndarray  # (M, 3) world points before noise
-    points: np.ndarray  # (M, 3) with noise
+class View:
+    """One depth view: what the sensor measured, and the truth behind it for the labels."""
+
+    clean: np.ndarray  # (M, 3) true world points before noise (ground truth, for the interior flags)
+    points: np.ndarray  # (M, 3) measured, in the frame the robot believes it is in
     part_ids: np.ndarray
     X_WC: np.ndarray
 
@@ -91,15 +93,17 @@ class _View:
 class Scanner:
     """Renders, fuses and labels scans of one world. Keep one per world: it caches the dome."""
 
-    def __init__(self, world: World, config: ScanConfig | None = None):
+    def __init__(self, world: World, config: ScanConfig | None = None, dome: list | None = None):
+        """``dome``: visibility trees from another scanner of the same object (they live in link
+        frames), for a world whose camera cannot fly around the object: the robot's head."""
         self.world = world
         self.config = config or world.scenario.scan
         K = world.camera.default_depth_render_camera().core().intrinsics()
         self._K = np.array([[K.focal_x(), K.center_x()], [K.focal_y(), K.center_y()]])
-        self._dome: list[cKDTree | None] | None = None
+        self._dome: list[cKDTree | None] | None = dome
 
     # --- rendering -------------------------------------------------------------------
-    def render(self, context, X_WC: np.ndarray | None, rng: np.random.Generator | None) -> _View:
+    def render(self, context, X_WC: np.ndarray | None, rng: np.random.Generator | None) -> View:
         """One depth + label view, back-projected to world points; noise when ``rng`` is given.
 
         ``X_WC`` moves a free camera there; None takes the camera where it is (the head).
@@ -124,7 +128,7 @@ class Scanner:
             noisy = self._backproject(u, v, z_noisy, X_WC)
         else:
             noisy = clean
-        return _View(clean, noisy, part[v, u], X_WC)
+        return View(clean, noisy, part[v, u], X_WC)
 
     def _backproject(self, u, v, z, X_WC) -> np.ndarray:
         (fx, cx), (fy, cy) = self._K
@@ -167,6 +171,12 @@ class Scanner:
         if len(first.points) < MIN_POINTS:
             raise InputError("empty scan: the front view sees no object (is it placed in front of the robot?)")
         views = [first] + [self.render(context, X, rng) for X in self.side_views(first.points, X_front)]
+        return self.fuse(context, views, rng, n_points)
+
+    def fuse(self, context, views: list["View"], rng: np.random.Generator, n_points: int | None = None) -> Scan:
+        """One cloud from registered views: normals per view toward its camera, then FPS."""
+        c = self.config
+        n_points = n_points or c.n_points
         per_view = c.raw_cap // len(views)
         pts, nrm, clean, ids = [], [], [], []
         for view in views:

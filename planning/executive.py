@@ -13,14 +13,16 @@ import dataclasses as dc
 import time
 
 import numpy as np
+import open3d as o3d
 from pydrake.systems.analysis import Simulator
 from scipy.spatial import cKDTree
 
 from drake_recon.config import PAPER
-from drake_recon.robot import ARM_JOINTS, BASE_JOINTS, HEAD_JOINTS, READY_ARM, TORSO_JOINT
+from drake_recon.errors import InputError
+from drake_recon.robot import ARM_JOINTS, BASE_JOINTS, READY_ARM, TORSO_JOINT, TUCKED_ARM
 from drake_recon.world import World
 from perception.sampling import farthest_point_indices
-from perception.scanning import Scanner
+from perception.scanning import Scan, Scanner, View
 from planning.control import RobotCommand
 from planning.scene import JointPath, PlanningScene
 
@@ -70,23 +72,46 @@ class Executive:
         self.simulator.Initialize()
         self.command_port = world.diagram.GetInputPort("robot_command")
         self.n = scene.n
+        self.base = [scene.idx[j] for j in BASE_JOINTS]
+        # Odometry error: true base joints minus what the robot believes. The simulation of the
+        # physics uses it; the robot's reasoning never reads it (it only sees its belief).
+        self.base_error = np.zeros(3)
+        robot = world.scenario.robot
+        self.drift_sigma = np.array([robot.localisation_sigma_xy, robot.localisation_sigma_xy,
+                                     np.deg2rad(robot.localisation_sigma_yaw_deg)])
         self.q_ref = self.q().copy()
         self._send(self.q_ref, np.zeros(self.n))
         self.log: list[tuple[str, float]] = []
 
-    # --- state and commands ---------------------------------------------------------------
-    def q(self) -> np.ndarray:
+    # --- state and commands (in the robot's believed frame) -------------------------------------
+    def _true_q(self) -> np.ndarray:
         return self.world.diagram.GetOutputPort("robot_state").Eval(self.context)[: self.n].copy()
+
+    def q(self) -> np.ndarray:
+        q = self._true_q()
+        q[self.base] -= self.base_error
+        return q
 
     def v(self) -> np.ndarray:
         return self.world.diagram.GetOutputPort("robot_state").Eval(self.context)[self.n:].copy()
 
+    def belief_to_true(self) -> np.ndarray:
+        """4x4 from the believed world frame to the true one (the base's pose error)."""
+        return _planar(self._true_q()[self.base]) @ np.linalg.inv(_planar(self.q()[self.base]))
+
     def cup(self) -> tuple[np.ndarray, np.ndarray]:
-        """Cup tip and axis from the robot's joint state (its own kinematics)."""
+        """Cup tip and axis from the robot's joint state (its own kinematics, believed frame)."""
         return self.scene.cup_pose(self.q())
 
     def _send(self, q_ref, v_ref, **task) -> None:
-        self.command_port.FixValue(self.context, RobotCommand(np.asarray(q_ref, float), np.asarray(v_ref, float), **task))
+        """Commands in the believed frame; the robot executes them relative to its true base."""
+        q_ref = np.asarray(q_ref, float).copy()
+        q_ref[self.base] += self.base_error
+        if task.get("cup_target") is not None:
+            T = self.belief_to_true()
+            task["cup_target"] = T[:3, :3] @ task["cup_target"] + T[:3, 3]
+            task["pull_dir"] = T[:3, :3] @ task["pull_dir"]
+        self.command_port.FixValue(self.context, RobotCommand(q_ref, np.asarray(v_ref, float), **task))
 
     def _step(self) -> None:
         self.simulator.AdvanceTo(self.context.get_time() + TICK)
@@ -96,9 +121,15 @@ class Executive:
 
     # --- free motion ----------------------------------------------------------------------
     def run_path(self, jp: JointPath) -> None:
+        """Follow a joint path; a base that drives picks up odometry drift on the way."""
+        q0, q1 = jp.at(0.0)[0], jp.at(jp.duration)[0]
+        travel = float(np.linalg.norm(q1[self.base[:2]] - q0[self.base[:2]]) + 0.5 * abs(q1[self.base[2]] - q0[self.base[2]]))
+        drift = self.rng.normal(0.0, 1.0, 3) * self.drift_sigma * min(travel / 0.5, 1.0)
+        start_error = self.base_error.copy()
         t0 = self.now()
         while self.now() - t0 < jp.duration + 0.3:
             q, v = jp.at(self.now() - t0 + TICK)
+            self.base_error = start_error + drift * min((self.now() - t0) / max(jp.duration, 1e-6), 1.0)
             self.q_ref = q
             self._send(q, v)
             self._step()
@@ -108,15 +139,16 @@ class Executive:
         self.run_path(self.scene.plan_path(self.q(), q_goal))
 
     def look_at(self, target: np.ndarray) -> None:
-        """Aim the head camera at a world point (pan/tilt from the base and torso pose)."""
+        """Aim the head camera at a world point: pan, then tilt, from the head links' kinematics."""
         q = self.q_ref.copy()
         idx = self.scene.idx
-        x, y, th = (q[idx[j]] for j in BASE_JOINTS)
-        head = np.array([x, y, 0.0]) + _rotz(th) @ np.array([-0.086875 + 0.053125 + 0.14253, 0.0, 0.0])
-        rel = _rotz(th).T @ (np.asarray(target) - head)
-        z_head = 0.37743 + q[idx[TORSO_JOINT]] + 0.603 + 0.058
+        q[idx["head_pan_joint"]] = q[idx["head_tilt_joint"]] = 0.0
+        X_pan = self.scene.frame_pose(q, "head_pan_link")
+        rel = X_pan[:3, :3].T @ (np.asarray(target) - X_pan[:3, 3])
         q[idx["head_pan_joint"]] = float(np.clip(np.arctan2(rel[1], rel[0]), -1.5, 1.5))
-        q[idx["head_tilt_joint"]] = float(np.clip(np.arctan2(z_head - target[2], np.hypot(rel[0], rel[1])), -0.7, 1.4))
+        X_tilt = self.scene.frame_pose(q, "head_tilt_link")
+        rel = X_tilt[:3, :3].T @ (np.asarray(target) - X_tilt[:3, 3])
+        q[idx["head_tilt_joint"]] = float(np.clip(np.arctan2(-rel[2], rel[0]), -0.7, 1.4))
         self.q_ref = q
 
     def settle(self, duration: float) -> None:
@@ -156,6 +188,25 @@ class Executive:
                     return q_pre
         return None
 
+    def reach_action(self, point: np.ndarray, pull_dir: np.ndarray, path_check, c0: Scan | None) -> bool:
+        """Drive to a base pose for the action, localise against C0 there, and bring the cup to
+        its pre-contact pose from where the base truly is; False when no base pose works."""
+        q_pre = self.place_and_reach(point, pull_dir, path_check)
+        if q_pre is None:
+            return False
+        arm = [self.scene.idx[j] for j in ARM_JOINTS]
+        q_drive = q_pre.copy()
+        q_drive[arm] = TUCKED_ARM  # drive with the arm folded, then reach
+        self.move_to(q_drive)
+        if c0 is not None:
+            self.look_at(point)
+            self.settle(0.4)
+            self.localise(c0)
+        d = np.asarray(pull_dir, float)
+        q_fixed = self.scene.solve_ik(point + self.config.approach_offset * d, -d, self.q(), fix_base=True, q_nominal=q_pre)
+        self.move_to(q_fixed if q_fixed is not None else np.concatenate([self.q()[: arm[0]], q_pre[arm[0]:]]))
+        return True
+
     def _follows(self, q_start: np.ndarray, points, cup_axis: np.ndarray, max_step: float = 0.6, margin: float = 0.08) -> bool:
         """Whether the arm can follow ``points`` continuously from ``q_start`` with the base fixed:
         warm-started IK, each solution close to the last and clear of the joint limits."""
@@ -193,13 +244,69 @@ class Executive:
         return self.world.suction.try_attach(self.context, query, self.world.object_bodies)
 
     # --- pull -----------------------------------------------------------------------------
-    def head_cloud(self) -> np.ndarray:
-        """One head-camera view of the object (robot pixels dropped by self-filtering), normalised units."""
+    def capture(self) -> View:
+        """One head-camera view of the object, back-projected from where the robot believes its head is.
+
+        Robot pixels are dropped (self-filtering: the robot knows its own body; here through the
+        label image)."""
         view = self.scanner.render(self.context, None, self.rng)
-        pts = view.points
+        T = np.linalg.inv(self.belief_to_true())
+        return dc.replace(view, points=view.points @ T[:3, :3].T + T[:3, 3], X_WC=T @ view.X_WC)
+
+    def head_cloud(self) -> np.ndarray:
+        """A head view in normalised units, 4,096 points, for the stop rule."""
+        pts = self.capture().points
         if len(pts) > 4096:
             pts = pts[farthest_point_indices(pts, 4096, self.rng)]
         return pts * self.scale_norm
+
+    # --- scanning and localisation ---------------------------------------------------------
+    def drive_to_view(self, eye: np.ndarray, target: np.ndarray) -> None:
+        """Put the head camera near ``eye`` looking at ``target``: base, torso, then head."""
+        q = self.q_ref.copy()
+        idx = self.scene.idx
+        for j, v in zip(ARM_JOINTS, TUCKED_ARM):
+            q[idx[j]] = v
+        yaw = float(np.arctan2(target[1] - eye[1], target[0] - eye[0]))
+        q[idx["base_theta_joint"]] = _unwrap_near(yaw, self.q()[idx["base_theta_joint"]])
+        q[idx[TORSO_JOINT]] = 0.0
+        q[idx["head_pan_joint"]] = q[idx["head_tilt_joint"]] = 0.0
+        cam = self.scene.frame_pose(q, "head_camera")
+        q[idx["base_x_joint"]] += eye[0] - cam[0, 3]
+        q[idx["base_y_joint"]] += eye[1] - cam[1, 3]
+        q[idx[TORSO_JOINT]] = float(np.clip(eye[2] - cam[2, 3], 0.0, 0.38))
+        self.move_to(q)
+        self.look_at(target)
+        self.settle(0.6)
+
+    def scan_object(self, n_points: int | None = None) -> Scan:
+        """The paper's three-view scan with the head camera: from where the robot stands, then
+        from the two front sides of the box it estimates; later views are registered to the first."""
+        X_WO = self.world.X_WO
+        self.look_at(X_WO[:3, 3] + np.array([0.0, 0.0, 0.6]))
+        self.settle(0.6)
+        first = self.capture()
+        if len(first.points) < 200:
+            raise InputError("empty scan: the head camera sees no object from where the robot stands")
+        views = [first]
+        for X in self.scanner.side_views(first.points, first.X_WC):
+            lo, hi = first.points.min(0), first.points.max(0)
+            self.drive_to_view(X[:3, 3], (lo + hi) / 2)
+            view = self.capture()
+            T = register(view.points, first.points)
+            views.append(dc.replace(view, points=view.points @ T[:3, :3].T + T[:3, 3], X_WC=T @ view.X_WC))
+        return self.scanner.fuse(self.context, views, self.rng, n_points)
+
+    def localise(self, c0: Scan) -> np.ndarray:
+        """Register a head view to C0 and correct the base belief; returns the correction (dx, dy, dyaw)."""
+        view = self.capture()
+        T = register(view.points, c0.points)  # believed frame -> C0's frame
+        q_b = self.q()[self.base]
+        p = T[:3, :3] @ np.array([q_b[0], q_b[1], 0.0]) + T[:3, 3]
+        correction = np.array([p[0] - q_b[0], p[1] - q_b[1], np.arctan2(T[1, 0], T[0, 0])])
+        self.base_error -= correction
+        self.q_ref[self.base] += correction
+        return correction
 
     def pull(self, pull_dir: np.ndarray) -> PullRecord:
         c = self.config
@@ -303,9 +410,25 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.mean(da**2) + np.mean(db**2))
 
 
-def _rotz(th: float) -> np.ndarray:
+def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06) -> np.ndarray:
+    """Point-to-plane ICP (Open3D) of ``source`` onto ``target``, kept planar (x, y, yaw): 4x4."""
+    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source, float)))
+    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(target, float)))
+    src, tgt = src.voxel_down_sample(0.01), tgt.voxel_down_sample(0.01)
+    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    T = np.eye(4)
+    for dist in (max_distance, max_distance / 3, max_distance / 6):
+        T = o3d.pipelines.registration.registration_icp(
+            src, tgt, dist, T, o3d.pipelines.registration.TransformationEstimationPointToPlane()).transformation
+        yaw = np.arctan2(T[1, 0], T[0, 0])
+        T = _planar(np.array([T[0, 3], T[1, 3], yaw]))
+    return T
+
+
+def _planar(xy_yaw: np.ndarray) -> np.ndarray:
+    x, y, th = xy_yaw
     c, s = np.cos(th), np.sin(th)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+    return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
 
 
 def _unwrap_near(angle: float, ref: float) -> float:

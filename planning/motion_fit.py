@@ -72,7 +72,8 @@ def _fit_line(p: np.ndarray) -> FittedMotion:
 def _fit_circle(p: np.ndarray) -> FittedMotion | None:
     c = p.mean(0)
     _, sv, vt = np.linalg.svd(p - c)
-    e1, e2, n = vt
+    e1, e2 = vt[0], vt[1]
+    n = np.cross(e1, e2)  # SVD may return a left-handed basis; the angle's sign needs e1 x e2
     uv = np.column_stack([(p - c) @ e1, (p - c) @ e2])
     # Algebraic (Kasa) fit as the start, then a geometric fit with a soft-L1 loss.
     A = np.column_stack([2 * uv, np.ones(len(uv))])

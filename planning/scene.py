@@ -85,6 +85,9 @@ class PlanningScene:
         for name, value in object_q.items():
             q[self.plant.GetJointByName(self.world.gt.part(name).joint.name, self.object_instance).position_start()] = value
         q[self.robot_start:self.robot_start + self.n] = q_robot
+        # The simulator's joint limits are compliant: a closed part rests a hair past its limit,
+        # which the planner's hard bounds would call infeasible.
+        q = np.clip(q, self.plant.GetPositionLowerLimits(), self.plant.GetPositionUpperLimits())
         self.plant.SetPositions(self.plant_context, q)
 
     def _full(self, q_robot) -> np.ndarray:
@@ -96,6 +99,10 @@ class PlanningScene:
         self.plant.SetPositions(self.plant_context, self._full(q_robot))
         X = self.cup.CalcPoseInWorld(self.plant_context)
         return X.translation(), X.rotation().matrix()[:, 0]
+
+    def frame_pose(self, q_robot, frame: str) -> np.ndarray:
+        self.plant.SetPositions(self.plant_context, self._full(q_robot))
+        return self.plant.GetFrameByName(frame, self.robot).CalcPoseInWorld(self.plant_context).GetAsMatrix4()
 
     def in_collision(self, q_robot, margin: float = 0.0) -> bool:
         self.plant.SetPositions(self.plant_context, self._full(q_robot))

@@ -1,0 +1,51 @@
+import numpy as np
+import pytest
+
+from planning.motion_fit import axis_errors, fit_motion, resample
+
+
+def _arc(center, axis, radius, a0, a1, n=300, noise=0.0, seed=0):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    e1 = np.cross(axis, [1.0, 0, 0] if abs(axis[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(axis, e1)
+    t = np.linspace(a0, a1, n)
+    p = np.asarray(center) + radius * (np.cos(t)[:, None] * e1 + np.sin(t)[:, None] * e2)
+    return p + np.random.default_rng(seed).normal(0, noise, p.shape)
+
+
+def test_a_door_arc_fits_a_revolute_axis():
+    path = _arc([0.3, -0.4, 0.1], [0, 0, -1], 0.7, 0.0, 0.9, noise=0.0005)
+    fit = fit_motion(path, scale_norm=1 / 1.2)
+    assert fit.type == "revolute"
+    err = axis_errors(fit.origin, fit.direction, [0.3, -0.4, 0.5], [0, 0, -1], True, 1 / 1.2)
+    assert err["angle_deg"] < 0.5 and err["E_mo_pos"] < 0.3
+    assert fit.range == pytest.approx(0.9, abs=0.02) and fit.radius == pytest.approx(0.7, abs=0.005)
+    assert np.dot(fit.direction, [0, 0, -1]) > 0  # the opening sense is kept
+
+
+def test_a_drawer_line_fits_prismatic_even_when_it_sags():
+    t = np.linspace(0, 0.3, 200)
+    path = np.column_stack([0.3 + t, np.zeros_like(t), 0.8 - 0.002 * np.sin(np.pi * t / 0.3)])  # 2 mm sag
+    fit = fit_motion(path + np.random.default_rng(1).normal(0, 0.0003, path.shape), scale_norm=1.0)
+    assert fit.type == "prismatic"
+    assert np.dot(fit.direction, [1, 0, 0]) > 0.999 and fit.range == pytest.approx(0.3, abs=0.01)
+
+
+def test_the_radius_rule_calls_a_huge_circle_a_line():
+    path = _arc([0, 5.0, 0], [0, 0, 1], 5.0, -0.1, 0.0)  # radius 5 m, normalised 5 > T_r
+    assert fit_motion(path, scale_norm=1.0).type == "prismatic"
+
+
+def test_resample_gives_uniform_spacing_and_rejects_a_still_gripper():
+    p = resample(np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0.0]]), 21)
+    assert np.allclose(np.linalg.norm(np.diff(p, axis=0), axis=1), 0.1)
+    with pytest.raises(ValueError, match="did not move"):
+        resample(np.zeros((5, 3)))
+
+
+def test_axis_errors_of_known_lines():
+    e = axis_errors([0, 0, 0], [0, 0, 1], [0.1, 0, 0], [0, np.sin(0.01), np.cos(0.01)], True, 2.0)
+    assert e["E_mo_dir"] == pytest.approx((1 - np.cos(0.01)) * 100)
+    assert e["E_mo_pos"] == pytest.approx(0.1 * 2.0 * 100, rel=1e-3)
+    assert "E_mo_pos" not in axis_errors([0, 0, 0], [1, 0, 0], [0, 0, 0], [1, 0, 0], False, 1.0)

@@ -1,0 +1,79 @@
+import numpy as np
+import pytest
+from pydrake.multibody.parsing import Parser
+from pydrake.multibody.plant import MultibodyPlant
+from pydrake.systems.analysis import Simulator
+
+from drake_recon.robot import FETCH_SDF, RobotConfig
+from drake_recon.world import Scenario, build_world
+from planning.control import RobotCommand
+from planning.executive import _planar, register
+from planning.scene import PlanningScene
+from conftest import scan_with
+
+
+@pytest.fixture(scope="module")
+def robot_world(object_dirs):
+    scenario = Scenario(object_dir=str(object_dirs("storage", 1)), robot=RobotConfig(enabled=True))
+    scenario.plant.time_step = 2e-3
+    return build_world(scenario)
+
+
+def test_fetch_has_the_published_kinematics():
+    plant = MultibodyPlant(0.0)
+    Parser(plant).AddModels(str(FETCH_SDF))
+    plant.Finalize()
+    assert plant.num_positions() == 13 and plant.num_actuators() == 13
+    j = plant.GetJointByName("shoulder_pan_joint")
+    assert j.position_upper_limits()[0] == pytest.approx(1.6056) and j.velocity_upper_limits()[0] == pytest.approx(1.256)
+    torso = plant.GetJointByName("torso_lift_joint")
+    assert torso.position_upper_limits()[0] == pytest.approx(0.38615)
+    efforts = {plant.get_joint_actuator(a).joint().name(): plant.get_joint_actuator(a).effort_limit() for a in plant.GetJointActuatorIndices()}
+    assert efforts["shoulder_lift_joint"] == pytest.approx(131.76) and efforts["wrist_roll_joint"] == pytest.approx(7.36)
+    plant.GetFrameByName("head_camera")  # the RGB-D camera rides on the head
+
+
+def test_controller_holds_the_robot_against_gravity(robot_world):
+    context = robot_world.new_context()
+    n = robot_world.plant.num_positions(robot_world.robot)
+    q0 = robot_world.diagram.GetOutputPort("robot_state").Eval(context)[:n].copy()
+    robot_world.diagram.GetInputPort("robot_command").FixValue(context, RobotCommand(q0, np.zeros(n)))
+    Simulator(robot_world.diagram, context).AdvanceTo(1.0)
+    q1 = robot_world.diagram.GetOutputPort("robot_state").Eval(context)[:n]
+    assert np.max(np.abs(q1 - q0)) < 2e-3
+    assert not robot_world.suction.is_attached(context)  # constraints start active: the world switches the cup off
+
+
+def test_the_cup_seals_only_on_a_surface_in_front_of_it(robot_world):
+    context = robot_world.new_context()
+    query = robot_world.diagram.GetOutputPort("query_object").Eval(context)
+    assert robot_world.suction.try_attach(context, query, robot_world.object_bodies) is None  # tucked arm, far from the cabinet
+    assert robot_world.suction.holding_force(context) == 0.0
+
+
+def test_ik_reaches_the_front_and_toppra_respects_speed_limits(robot_world):
+    scene = PlanningScene(robot_world)
+    context = robot_world.new_context()
+    n = scene.n
+    q0 = robot_world.diagram.GetOutputPort("robot_state").Eval(context)[:n].copy()
+    scene.sync(robot_world.joint_positions(context), q0)
+    front = np.asarray(robot_world.gt.bounds_world)[1][0]
+    target = np.array([front + 0.06, 0.0, 0.6])
+    q = scene.solve_ik(target, np.array([-1.0, 0, 0]), q0, base_box=((front + 0.5, front + 1.2), (-0.4, 0.4), (np.pi - 0.6, np.pi + 0.6)))
+    assert q is not None
+    p, axis = scene.cup_pose(q)
+    assert np.linalg.norm(p - target) < 0.008 and axis @ [-1.0, 0, 0] > np.cos(np.deg2rad(5))
+    assert not scene.in_collision(q)
+    path = scene.plan_path(q0, q)
+    v = np.array([path.at(t)[1] for t in np.linspace(0, path.duration, 200)])
+    assert np.all(np.abs(v) <= scene.v_max * 1.02 + 1e-6)
+    np.testing.assert_allclose(path.at(path.duration)[0], q, atol=1e-6)
+
+
+def test_registration_recovers_a_planar_pose_error(scanner_of):
+    scan, _ = scan_with(scanner_of("refrigerator", 1), {})
+    truth = _planar(np.array([0.03, -0.02, np.deg2rad(1.5)]))
+    moved = scan.points @ truth[:3, :3].T + truth[:3, 3]
+    T = register(moved, scan.points)
+    back = T @ truth
+    assert np.linalg.norm(back[:2, 3]) < 0.004 and abs(np.arctan2(back[1, 0], back[0, 0])) < np.deg2rad(0.3)
