@@ -42,6 +42,7 @@ class PullConfig:
     follow_gain: float = 0.15  # low-pass gain of the direction toward the measured cup velocity
     min_speed: float = 0.01  # m/s; below this the direction is not updated (stall)
     time_limit: float = 18.0  # s of simulated pulling
+    force_guard: float = 0.8  # stop pulling above this share of the cup's holding limit
     restore_speed: float = 0.08  # m/s along the recorded path
     # Base poses tried in order: distance behind the action point and sideways offset (m).
     # Standing to the side lets the pull sweep across the arm's workspace instead of folding it.
@@ -121,15 +122,17 @@ class Executive:
 
     # --- free motion ----------------------------------------------------------------------
     def run_path(self, jp: JointPath) -> None:
-        """Follow a joint path; a base that drives picks up odometry drift on the way."""
+        """Follow a joint path. A base that drives ends up with a fresh localisation error (seeded,
+        the scenario's sigma, reached gradually on the way): odometry, not a random walk."""
         q0, q1 = jp.at(0.0)[0], jp.at(jp.duration)[0]
         travel = float(np.linalg.norm(q1[self.base[:2]] - q0[self.base[:2]]) + 0.5 * abs(q1[self.base[2]] - q0[self.base[2]]))
-        drift = self.rng.normal(0.0, 1.0, 3) * self.drift_sigma * min(travel / 0.5, 1.0)
         start_error = self.base_error.copy()
+        end_error = self.rng.normal(0.0, 1.0, 3) * self.drift_sigma if travel > 0.05 else start_error
         t0 = self.now()
         while self.now() - t0 < jp.duration + 0.3:
             q, v = jp.at(self.now() - t0 + TICK)
-            self.base_error = start_error + drift * min((self.now() - t0) / max(jp.duration, 1e-6), 1.0)
+            blend = min((self.now() - t0) / max(jp.duration, 1e-6), 1.0)
+            self.base_error = start_error + blend * (end_error - start_error)
             self.q_ref = q
             self._send(q, v)
             self._step()
@@ -343,6 +346,9 @@ class Executive:
             if force > suction.config.max_force:
                 suction.release(self.context)
                 rec.reason = f"suction lost at {force:.0f} N"
+                break
+            if force > c.force_guard * suction.config.max_force:  # the part or the arm resists: stop while still holding
+                rec.ok, rec.reason = True, f"force guard at {force:.0f} N"
                 break
             if self.now() >= next_scan:
                 cloud = self.head_cloud()

@@ -1,0 +1,52 @@
+import json
+
+import numpy as np
+import pytest
+
+from drake_recon.cli import main
+from drake_recon.interact_job import interact, oracle_actions, sealable
+from drake_recon.objects.source import ObjectSource
+from conftest import scan_with
+
+
+def test_oracle_interaction_opens_fits_and_restores_a_drawer(tmp_path, capsys):
+    assert main(["interact", "--category", "table", "--seed", "2", "--oracle", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "interact.json").read_text())
+    assert report["oracle"] is True and "ORACLE" in report["note"]
+    assert "ORACLE MODE" in capsys.readouterr().err
+    part = report["parts"][0]
+    assert part["success"] and part["type_correct"] and part["restored"]
+    assert part["errors"]["angle_deg"] < 2.0
+    assert part["opened_fraction"] > 0.3
+    assert report["success_rate"] == 1.0
+    assert (tmp_path / "replay.html").stat().st_size > 10000  # the Meshcat replay, self-contained
+
+
+def test_a_locked_part_is_reported_and_the_run_goes_on(tmp_path):
+    # Lock the door in its SDF: the ground truth still says it opens, the physics says no.
+    src = ObjectSource(category="microwave", seed=1)
+    obj_dir, gt = src.materialise(tmp_path / "object")
+    sdf = (obj_dir / "object.sdf").read_text()
+    upper = f"<upper>{gt.moving_parts[0].joint.upper:.6g}</upper>"
+    assert upper in sdf
+    (obj_dir / "object.sdf").write_text(sdf.replace(upper, "<upper>0.001</upper>"))
+    report = interact(ObjectSource(path=str(obj_dir)), tmp_path, replay=False, quiet=True)
+    part = report["parts"][0]
+    assert not part["success"] and part["opened_fraction"] < 0.05
+    assert part["actions"] and all("result" in a for a in part["actions"])
+    assert report["success_rate"] == 0.0
+
+
+def test_the_oracle_picks_flat_faces_far_from_the_hinge(scanner_of):
+    scanner = scanner_of("refrigerator", 3)
+    scan, _ = scan_with(scanner, {})
+    gt = scanner.world.gt
+    k = next(i for i, p in enumerate(gt.parts) if p.joint is not None)
+    actions = oracle_actions(scan, gt, k, np.random.default_rng(0))
+    assert actions and actions[0].score == pytest.approx(1.0, abs=0.05)
+    j = gt.parts[k].joint
+    rel = actions[0].point - np.asarray(j.origin_world)
+    radial = rel - (rel @ np.asarray(j.direction_world)) * np.asarray(j.direction_world)
+    assert np.linalg.norm(radial) > 0.25  # far from the hinge line
+    sel = scan.part_ids == k
+    assert 0 < sealable(scan.points[sel], scan.normals[sel]).sum() < sel.sum()  # handles and edges are not sealable
