@@ -91,8 +91,12 @@ def bench_robot(split: str, per_category: int, work: Path) -> tuple[dict, list[t
     with multiprocessing.get_context("spawn").Pool(WORKERS) as pool:
         reports = list(tqdm(pool.imap_unordered(_interact_one, jobs), total=len(jobs), desc="bench robot", unit="object", file=sys.stderr))
     parts = {c: [] for c in CATEGORIES}
-    for category, _, report in reports:
+    listing = []
+    for category, seed, report in sorted(reports, key=lambda r: (CATEGORIES.index(r[0]), r[1])):
         parts[category] += [p for p in report["parts"] if not p.get("skipped")]
+        listing += [{"category": category, "seed": seed, "part": p["part"], "success": p["success"],
+                     "result": p.get("reason") or (p["actions"][-1]["result"] if p.get("actions") else ""),
+                     "opened_fraction": p.get("opened_fraction"), "errors": p.get("errors")} for p in report["parts"]]
 
     def summary(ps):
         ok = [p for p in ps if p["success"]]
@@ -108,6 +112,7 @@ def bench_robot(split: str, per_category: int, work: Path) -> tuple[dict, list[t
     figures = summary([p for ps in parts.values() for p in ps])
     figures["oracle"] = True
     figures["per_category"] = {c: summary(ps) for c, ps in parts.items() if ps}
+    figures["parts"] = listing
     paper = {"E_mo_dir": "2.00 (Ditto 9.68)", "E_mo_pos": "1.13 (Ditto 5.21)"}
     target = {"success_rate": ">= 0.95", "E_mo_dir": "<= 0.05", "E_mo_pos": "<= 0.5", "wall_s_per_part": "< 20"}
     rows = [(k, f"{figures[k]:.4f}", paper.get(k, "-"), target.get(k, "")) for k in

@@ -29,6 +29,8 @@ class RobotCommand:
     k_across: float = 50.0  # N/m
     d_task: float = 40.0  # N s/m
     f_max: float = 60.0  # N
+    k_rot: float = 8.0  # N m/rad: keeps the cup axis against the pull, so the cup turns with a door
+    d_rot: float = 0.8  # N m s/rad
 
 
 class FetchController(LeafSystem):
@@ -84,5 +86,12 @@ class FetchController(LeafSystem):
             # No null-space posture term: a kinematic null-space projection is not dynamically
             # consistent, and its leak pressed the cup across the part's path (up to 40 N, measured).
             tau[self.arm] += Ja.T @ F
+            # Orientation: the cup axis (gripper +x) follows -pull_dir. A point cup transmits no
+            # torque, but the gripper behind it must not lean on a part that turns under it.
+            Jw = self.plant.CalcJacobianSpatialVelocity(self.context, JacobianWrtVariable.kV, self.cup_frame, np.zeros(3),
+                                                        self.plant.world_frame(), self.plant.world_frame())[:3, self.arm]
+            axis = self.plant.CalcRelativeTransform(self.context, self.plant.world_frame(), self.cup_frame).rotation().matrix()[:, 0]
+            torque = cmd.k_rot * np.cross(axis, -d) - cmd.d_rot * (Jw @ v[self.arm])
+            tau[self.arm] += Jw.T @ torque
         u = np.clip(tau[self.act_dof], -self.effort, self.effort)
         output.SetFromVector(u)

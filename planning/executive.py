@@ -28,6 +28,7 @@ from planning.scene import JointPath, PlanningScene
 
 TICK = 0.02  # s, the executive's rate (the controller runs at the plant's step)
 WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
+GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
 
 
 @dc.dataclass
@@ -320,6 +321,7 @@ class Executive:
         last_cloud = self.head_cloud()
         t0 = self.now()
         next_scan = t0 + PAPER.rescan_period_s
+        recent: list[float] = []
         while True:
             p, _ = self.cup()
             rec.times.append(self.now() - t0)
@@ -347,8 +349,10 @@ class Executive:
                 suction.release(self.context)
                 rec.reason = f"suction lost at {force:.0f} N"
                 break
-            if force > c.force_guard * suction.config.max_force:  # the part or the arm resists: stop while still holding
-                rec.ok, rec.reason = True, f"force guard at {force:.0f} N"
+            recent.append(force)
+            steady = float(np.median(recent[-GUARD_TICKS:]))  # transients at the start of a motion do not count
+            if len(recent) >= GUARD_TICKS and steady > c.force_guard * suction.config.max_force:
+                rec.ok, rec.reason = True, f"force guard at {steady:.0f} N"  # the part or the arm resists: stop, still holding
                 break
             if self.now() >= next_scan:
                 cloud = self.head_cloud()
