@@ -57,12 +57,6 @@ def robot_only_plant() -> tuple[MultibodyPlant, object]:
     return plant, instance
 
 
-def joint_slices(plant: MultibodyPlant, instance) -> dict[str, int]:
-    """Joint name -> index into the robot instance's position vector."""
-    start = min(plant.GetJointByName(n, instance).position_start() for n in BASE_JOINTS + (TORSO_JOINT,) + HEAD_JOINTS + ARM_JOINTS)
-    return {n: plant.GetJointByName(n, instance).position_start() - start for n in BASE_JOINTS + (TORSO_JOINT,) + HEAD_JOINTS + ARM_JOINTS}
-
-
 class SuctionCup:
     """Attach, hold and release through one re-targetable distance constraint."""
 

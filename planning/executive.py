@@ -10,7 +10,6 @@ comes from the robot's own state and its head camera; ground truth is never read
 from __future__ import annotations
 
 import dataclasses as dc
-import time
 
 import numpy as np
 import open3d as o3d
@@ -81,9 +80,11 @@ class Executive:
         robot = world.scenario.robot
         self.drift_sigma = np.array([robot.localisation_sigma_xy, robot.localisation_sigma_xy,
                                      np.deg2rad(robot.localisation_sigma_yaw_deg)])
+        # What the planner assumes of the object: every part closed, unless the robot itself left
+        # one open (it knows from its own fit). Never the simulator's joint state.
+        self.believed_parts: dict[str, float] = {}
         self.q_ref = self.q().copy()
         self._send(self.q_ref, np.zeros(self.n))
-        self.log: list[tuple[str, float]] = []
 
     # --- state and commands (in the robot's believed frame) -------------------------------------
     def _true_q(self) -> np.ndarray:
@@ -139,7 +140,7 @@ class Executive:
             self._step()
 
     def move_to(self, q_goal: np.ndarray) -> None:
-        self.scene.sync(self.world.joint_positions(self.context), self.q())
+        self.scene.sync(self.believed_parts, self.q())
         self.run_path(self.scene.plan_path(self.q(), q_goal))
 
     def look_at(self, target: np.ndarray) -> None:
@@ -166,7 +167,7 @@ class Executive:
         """A robot q with the cup ``approach_offset`` off ``point``, axis along -pull_dir, from a base
         pose from which the intended pull (``path_check`` points) is reachable too; None if no pose works."""
         c = self.config
-        self.scene.sync(self.world.joint_positions(self.context), self.q())
+        self.scene.sync(self.believed_parts, self.q())
         d = np.asarray(pull_dir, float)
         dh = np.array([d[0], d[1], 0.0])
         dh = dh / np.linalg.norm(dh) if np.linalg.norm(dh) > 0.2 else self._toward_robot(point)
@@ -371,7 +372,6 @@ class Executive:
     def hold_here(self) -> None:
         """Hold the cup where it is (the part stays open while the opened state is scanned)."""
         p, _ = self.cup()
-        self._hold_target = p
         self._send(self.q_ref, np.zeros(self.n), cup_target=p, pull_dir=np.array([1.0, 0, 0]), k_along=800.0, k_across=800.0, f_max=60.0)
 
     def push_back(self, cup_path: np.ndarray, overshoot: float = 0.015) -> None:
@@ -403,12 +403,6 @@ class Executive:
             self._step()
         self.q_ref = self.q()
         self.settle(0.2)
-
-    def timed(self, label: str, fn, *args):
-        t0 = time.perf_counter()
-        out = fn(*args)
-        self.log.append((label, time.perf_counter() - t0))
-        return out
 
 
 def chamfer(a: np.ndarray, b: np.ndarray) -> float:

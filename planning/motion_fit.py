@@ -28,10 +28,6 @@ class FittedMotion:
     residual: float  # RMS distance of the samples to the fitted curve (m)
     radius: float  # fitted circle radius (m); inf for a line
 
-    def vector(self) -> np.ndarray:
-        """The 7-d motion vector of the networks: (type, origin, direction); type 1 revolute, 0 prismatic."""
-        return np.concatenate([[1.0 if self.type == "revolute" else 0.0], self.origin, self.direction])
-
     def to_dict(self) -> dict:
         return {"type": self.type, "origin": self.origin.tolist(), "direction": self.direction.tolist(),
                 "range": float(self.range), "residual": float(self.residual), "radius": float(self.radius)}
@@ -71,7 +67,7 @@ def _fit_line(p: np.ndarray) -> FittedMotion:
 
 def _fit_circle(p: np.ndarray) -> FittedMotion | None:
     c = p.mean(0)
-    _, sv, vt = np.linalg.svd(p - c)
+    vt = np.linalg.svd(p - c)[2]
     e1, e2 = vt[0], vt[1]
     n = np.cross(e1, e2)  # SVD may return a left-handed basis; the angle's sign needs e1 x e2
     uv = np.column_stack([(p - c) @ e1, (p - c) @ e2])

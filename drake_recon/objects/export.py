@@ -14,7 +14,7 @@ import trimesh
 
 from drake_recon.objects.builders import CONTENT_COLOR, HANDLE_COLOR, PANEL_DENSITY
 from drake_recon.objects.ground_truth import GroundTruth, ground_truth_of
-from drake_recon.objects.model import ArticulatedObject, Box, Cylinder, Part
+from drake_recon.objects.model import ArticulatedObject, Box, Part
 
 DENSITY = PANEL_DENSITY  # kg/m^3, wood and sheet-metal panels on average
 SDF_NAME, JSON_NAME = "object.sdf", "object.json"

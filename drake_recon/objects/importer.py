@@ -16,7 +16,6 @@ from pathlib import Path
 import numpy as np
 import trimesh
 from pydrake.geometry import Mesh, Role, SceneGraph
-from pydrake.math import RigidTransform
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 

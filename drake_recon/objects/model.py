@@ -11,10 +11,6 @@ import dataclasses as dc
 import numpy as np
 import trimesh
 
-STATIC_KINDS = ("static",)
-MOVING_KINDS = ("drawer", "door", "lid", "sliding_door")
-
-
 @dc.dataclass(frozen=True)
 class Box:
     center: tuple[float, float, float]
