@@ -30,6 +30,7 @@ from planning.scene import PlanningScene
 MAX_ATTEMPTS = 3  # actions per part before it is reported as failed
 MIN_OPENED = 0.1  # share of the joint range a successful pull opens at least
 CUP_PATCH = 0.025  # m; radius of the flat patch a 40 mm cup needs to seal
+GRIPPER_CLEARANCE = 0.07  # m; the gripper behind the cup is 11 cm wide
 
 
 @dc.dataclass
@@ -41,15 +42,18 @@ class Action:
 
 def sealable(points: np.ndarray, normals: np.ndarray, radius: float = CUP_PATCH) -> np.ndarray:
     """Points where a suction cup can seal: a flat patch of the cup's size around them (so not on
-    a handle bar, an edge or a corner), judged from the scan alone."""
+    a handle bar, an edge or a corner), and nothing standing out of the surface within the
+    gripper's reach (a handle beside the cup would catch the gripper); from the scan alone."""
     tree = cKDTree(points)
     ok = np.zeros(len(points), bool)
+    clearance = tree.query_ball_point(points, GRIPPER_CLEARANCE)
     for i, nb in enumerate(tree.query_ball_point(points, radius)):
         if len(nb) < 4:  # 8,192 points leave ~1.5 cm between neighbours
             continue
         n = normals[i]
         flat = np.abs((points[nb] - points[i]) @ n) < 0.01  # the depth noise is a few mm; a handle stands 3-5 cm off
-        ok[i] = np.mean((normals[nb] @ n > 0.8) & flat) > 0.85
+        clear = np.max((points[clearance[i]] - points[i]) @ n) < 0.015
+        ok[i] = clear and np.mean((normals[nb] @ n > 0.8) & flat) > 0.85
     return ok
 
 

@@ -48,7 +48,10 @@ def scan_object(source: ObjectSource, out: Path, fractions: dict[str, float], no
 
 
 def demo(out: Path) -> None:
-    """For now the main job scans the default object at rest and with each part opened."""
+    """For now the main job scans the default object at rest and with each part opened, then
+    lets the Fetch open every part with oracle actions (the networks come with later issues)."""
+    from drake_recon.interact_job import interact
+
     category, seed = DEMO_OBJECT
     source = ObjectSource(category=category, seed=seed)
     t0 = time.perf_counter()
@@ -60,4 +63,7 @@ def demo(out: Path) -> None:
         scan = scan_state(scanner, fractions, seed=k)
         write_scan(scan, out / name, f"{source.describe()}: {name}")
         print(f"[demo] {name}: {len(scan.points)} points, {int(scan.interior.sum())} interior -> {out / name / 'scan.png'}")
-    print(f"[demo] done in {time.perf_counter() - t0:.1f} s; pictures under {out}/*/scan.png")
+    print("[demo] the Fetch now opens each part (ORACLE actions: chosen from ground truth)")
+    report = interact(ObjectSource(path=str(out / "object")), out / "interact")
+    print(f"[demo] done in {time.perf_counter() - t0:.1f} s: scans {out}/*/scan.png, robot run {out / 'interact' / 'interact.json'} "
+          f"(success {report['success_rate']:.0%}), replay {out / 'interact' / 'replay.html'}")

@@ -208,9 +208,12 @@ class Executive:
             self.settle(0.4)
             self.localise(c0)
         d = np.asarray(pull_dir, float)
-        q_fixed = self.scene.solve_ik(point + self.config.approach_offset * d, -d, self.q(), fix_base=True, q_nominal=q_pre)
-        self.move_to(q_fixed if q_fixed is not None else np.concatenate([self.q()[: arm[0]], q_pre[arm[0]:]]))
-        return True
+        pre = point + self.config.approach_offset * d
+        q_fixed = self.scene.solve_ik(pre, -d, self.q(), fix_base=True, q_nominal=q_pre)
+        if q_fixed is None:  # from where the base truly stands the arm cannot make it
+            return False
+        self.move_to(q_fixed)
+        return bool(np.linalg.norm(self.cup()[0] - pre) < 0.02)
 
     def _follows(self, q_start: np.ndarray, points, cup_axis: np.ndarray, max_step: float = 0.6, margin: float = 0.08) -> bool:
         """Whether the arm can follow ``points`` continuously from ``q_start`` with the base fixed:
