@@ -30,7 +30,8 @@ from planning.scene import PlanningScene
 MAX_ATTEMPTS = 3  # actions per part before it is reported as failed
 MIN_OPENED = 0.1  # share of the joint range a successful pull opens at least
 CUP_PATCH = 0.025  # m; radius of the flat patch a 40 mm cup needs to seal
-GRIPPER_CLEARANCE = 0.07  # m; the gripper behind the cup is 11 cm wide
+CUP_CLEARANCE = 0.045  # m; nothing may stand out of the surface this close: the cup is 4 cm wide, the gripper box sits 7 cm back
+TRIM_START, TRIM_END = 3, 5  # ticks of the recorded pull left out of the fit
 
 
 @dc.dataclass
@@ -43,10 +44,10 @@ class Action:
 def sealable(points: np.ndarray, normals: np.ndarray, radius: float = CUP_PATCH) -> np.ndarray:
     """Points where a suction cup can seal: a flat patch of the cup's size around them (so not on
     a handle bar, an edge or a corner), and nothing standing out of the surface within the
-    gripper's reach (a handle beside the cup would catch the gripper); from the scan alone."""
+    cup's reach (a handle beside the cup would catch it); from the scan alone."""
     tree = cKDTree(points)
     ok = np.zeros(len(points), bool)
-    clearance = tree.query_ball_point(points, GRIPPER_CLEARANCE)
+    clearance = tree.query_ball_point(points, CUP_CLEARANCE)
     for i, nb in enumerate(tree.query_ball_point(points, radius)):
         if len(nb) < 4:  # 8,192 points leave ~1.5 cm between neighbours
             continue
@@ -60,12 +61,13 @@ def sealable(points: np.ndarray, normals: np.ndarray, radius: float = CUP_PATCH)
 def oracle_actions(scan: Scan, gt: GroundTruth, part_index: int, rng: np.random.Generator, n_dirs: int = 10) -> list[Action]:
     """Candidate pulls on one part, best first, from ground truth (the oracle's only use of it)."""
     part = gt.parts[part_index]
-    sel = (scan.part_ids == part_index) & ~scan.interior
-    pts, nrm = scan.points[sel], scan.normals[sel]
-    if len(pts) == 0:
-        return []
-    flat = sealable(pts, nrm)
-    pts, nrm = pts[flat], nrm[flat]
+    # Sealable on the whole cloud, and the cup's patch all on this part: a point by the seam
+    # between two drawers would seal on both.
+    ok = sealable(scan.points, scan.normals) & (scan.part_ids == part_index) & ~scan.interior
+    tree = cKDTree(scan.points)
+    for i in np.flatnonzero(ok):
+        ok[i] = np.all(scan.part_ids[tree.query_ball_point(scan.points[i], CUP_PATCH)] == part_index)
+    pts, nrm = scan.points[ok], scan.normals[ok]
     if len(pts) == 0:
         return []
     mean_n = nrm.mean(0)
@@ -199,7 +201,9 @@ def _interact_part(exe: Executive, world: World, gt: GroundTruth, part: PartTrut
                 exe.release_and_retreat()
             candidates = _drop_near(candidates, action)
             continue
-        fit = fit_motion(np.asarray(rec.cup_path), exe.scale_norm)
+        # The first ticks carry the seal's settling, the last ones a torn-off cup: fit what is between.
+        path = np.asarray(rec.cup_path)[TRIM_START:len(rec.cup_path) - (TRIM_END if "lost" in rec.reason else 0)]
+        fit = fit_motion(path, exe.scale_norm)
         tr = time.perf_counter()
         if not world.suction.is_attached(exe.context):  # the cup let go at the end: seal again where it left
             _, axis = exe.cup()

@@ -139,9 +139,14 @@ class Executive:
             self._send(q, v)
             self._step()
 
-    def move_to(self, q_goal: np.ndarray) -> None:
+    def move_to(self, q_goal: np.ndarray, tolerance: float = 0.01, patience: float = 2.0) -> None:
+        """A planned joint move, then holding the goal until the joints settle within ``tolerance``."""
         self.scene.sync(self.believed_parts, self.q())
         self.run_path(self.scene.plan_path(self.q(), q_goal))
+        t0 = self.now()
+        while np.max(np.abs(self.q() - q_goal)) > tolerance and self.now() - t0 < patience:
+            self._send(q_goal, np.zeros(self.n))
+            self._step()
 
     def look_at(self, target: np.ndarray) -> None:
         """Aim the head camera at a world point: pan, then tilt, from the head links' kinematics."""
@@ -209,7 +214,9 @@ class Executive:
             self.localise(c0)
         d = np.asarray(pull_dir, float)
         pre = point + self.config.approach_offset * d
-        q_fixed = self.scene.solve_ik(pre, -d, self.q(), fix_base=True, q_nominal=q_pre)
+        seed = self.q()
+        seed[arm] = q_pre[arm]  # the planned arm posture, from where the base truly is
+        q_fixed = self.scene.solve_ik(pre, -d, seed, fix_base=True, q_nominal=seed)
         if q_fixed is None:  # from where the base truly stands the arm cannot make it
             return False
         self.move_to(q_fixed)
@@ -421,12 +428,13 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06)
     """Point-to-plane ICP (Open3D) of ``source`` onto ``target``, kept planar (x, y, yaw): 4x4."""
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source, float)))
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(target, float)))
-    src, tgt = src.voxel_down_sample(0.01), tgt.voxel_down_sample(0.01)
+    src, tgt = src.voxel_down_sample(0.005), tgt.voxel_down_sample(0.005)
     tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
     T = np.eye(4)
-    for dist in (max_distance, max_distance / 3, max_distance / 6):
+    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=100)
+    for dist in (max_distance, max_distance / 3, max_distance / 6, max_distance / 12):
         T = o3d.pipelines.registration.registration_icp(
-            src, tgt, dist, T, o3d.pipelines.registration.TransformationEstimationPointToPlane()).transformation
+            src, tgt, dist, T, o3d.pipelines.registration.TransformationEstimationPointToPlane(), criteria).transformation
         yaw = np.arctan2(T[1, 0], T[0, 0])
         T = _planar(np.array([T[0, 3], T[1, 3], yaw]))
     return T

@@ -14,7 +14,8 @@ from scipy.optimize import least_squares
 
 from drake_recon.config import PAPER
 
-CIRCLE_GAIN = 0.5  # the circle's residual must be below this share of the line's
+CIRCLE_GAIN = 0.25  # the circle's residual must be below this share of the line's (a 28 cm drawer pull that bowed
+# 9 mm passed at 0.5; door arcs of 20 degrees measure below 0.15)
 
 
 @dc.dataclass
