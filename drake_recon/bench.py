@@ -99,8 +99,8 @@ def bench_robot(split: str, per_category: int, work: Path) -> tuple[dict, list[t
                      "opened_fraction": p.get("opened_fraction"), "errors": p.get("errors")} for p in report["parts"]]
 
     def summary(ps):
-        ok = [p for p in ps if p["success"]]
-        return {"n_parts": len(ps), "success_rate": len(ok) / len(ps) if ps else float("nan"),
+        ok = [p for p in ps if "errors" in p]  # every part the robot fitted, opened enough or not
+        return {"n_parts": len(ps), "success_rate": sum(p["success"] for p in ps) / len(ps) if ps else float("nan"),
                 "E_mo_dir": _mean([p["errors"]["E_mo_dir"] for p in ok]),
                 "E_mo_pos": _mean([p["errors"]["E_mo_pos"] for p in ok if "E_mo_pos" in p["errors"]]),
                 "angle_deg": _mean([p["errors"]["angle_deg"] for p in ok]),

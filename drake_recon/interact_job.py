@@ -28,7 +28,8 @@ from planning.motion_fit import axis_errors, fit_motion
 from planning.scene import PlanningScene
 
 MAX_ATTEMPTS = 3  # actions per part before it is reported as failed
-MIN_OPENED = 0.1  # share of the joint range a successful pull opens at least
+MIN_OPENED = 0.1  # evaluation: share of the joint range a successful pull opens at least
+MIN_TRAVEL = 0.05  # m; the robot retries elsewhere when its cup moved less than this
 CUP_PATCH = 0.025  # m; radius of the flat patch a 40 mm cup needs to seal
 CUP_CLEARANCE = 0.045  # m; nothing may stand out of the surface this close: the cup is 4 cm wide, the gripper box sits 7 cm back
 TRIM_START, TRIM_END = 3, 5  # ticks of the recorded pull left out of the fit
@@ -138,14 +139,15 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
 
     done = [r for r in results if not r.get("skipped")]
     ok = [r for r in done if r["success"]]
+    fitted = [r for r in done if "errors" in r]
     report = {
         "oracle": True,
         "note": "ORACLE: action points and directions were chosen from ground truth",
         "object": source.describe(),
         "n_parts": len(results),
         "success_rate": len(ok) / len(done) if done else 0.0,
-        "E_mo_dir": _mean([r["errors"]["E_mo_dir"] for r in ok]),
-        "E_mo_pos": _mean([r["errors"]["E_mo_pos"] for r in ok if "E_mo_pos" in r["errors"]]),
+        "E_mo_dir": _mean([r["errors"]["E_mo_dir"] for r in fitted]),
+        "E_mo_pos": _mean([r["errors"]["E_mo_pos"] for r in fitted if "E_mo_pos" in r["errors"]]),
         "opened_fraction": _mean([r["opened_fraction"] for r in done]),
         "wall_s_per_part": _mean([r["timing"]["total_s"] for r in done]),
         "wall_s": time.perf_counter() - t_start,
@@ -195,8 +197,10 @@ def _interact_part(exe: Executive, world: World, gt: GroundTruth, part: PartTrut
         entry.update({"result": rec.reason, "max_force_N": rec.max_force, "pull_sim_s": rec.sim_s, "rescans": rec.n_rescans,
                       "opened_fraction": opened})
         say(f"  attempt {attempt + 1}: {rec.reason}; opened {opened:.0%} of the range, peak cup force {rec.max_force:.0f} N")
-        moved_enough = opened >= MIN_OPENED and len(rec.cup_path) > 20
-        if not moved_enough:
+        # The robot judges the pull by its own cup path, never by the simulator's joint.
+        travelled = float(np.sum(np.linalg.norm(np.diff(np.asarray(rec.cup_path), axis=0), axis=1))) if len(rec.cup_path) > 1 else 0.0
+        entry["cup_travel_m"] = travelled
+        if travelled < MIN_TRAVEL:
             if world.suction.is_attached(exe.context):
                 exe.release_and_retreat()
             candidates = _drop_near(candidates, action)
@@ -217,12 +221,12 @@ def _interact_part(exe: Executive, world: World, gt: GroundTruth, part: PartTrut
         errors = axis_errors(fit.origin, fit.direction, part.joint.origin_world, part.joint.direction_world,
                              part.joint.type == "revolute", gt.scale_norm)
         timing["total_s"] = time.perf_counter() - t0
-        return {"part": part.name, "kind": part.kind, "success": True, "actions": attempts,
+        return {"part": part.name, "kind": part.kind, "success": bool(opened >= MIN_OPENED), "actions": attempts,
                 "fitted": fit.to_dict(), "type_correct": fit.type == part.joint.type,
                 "ground_truth": {"type": part.joint.type, "origin": part.joint.origin_world, "direction": part.joint.direction_world,
                                  "range": joint_range},
                 "errors": errors, "opened": q_open - part.joint.lower, "opened_fraction": opened,
-                "range_error": abs(fit.range - (q_open - part.joint.lower) * (1.0 if part.joint.type == "revolute" else 1.0)),
+                "range_error": abs(fit.range - (q_open - part.joint.lower)),  # rad or m, as the joint
                 "restored": bool(abs(q_after - part.joint.lower) < 0.03 * joint_range + 1e-3), "closed_at": q_after,
                 "timing": timing}
     timing["total_s"] = time.perf_counter() - t0
