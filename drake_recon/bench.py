@@ -104,6 +104,8 @@ def bench_robot(split: str, per_category: int, work: Path) -> tuple[dict, list[t
                 "E_mo_dir": _mean([p["errors"]["E_mo_dir"] for p in ok]),
                 "E_mo_pos": _mean([p["errors"]["E_mo_pos"] for p in ok if "E_mo_pos" in p["errors"]]),
                 "angle_deg": _mean([p["errors"]["angle_deg"] for p in ok]),
+                "E_mo_dir_median": _median([p["errors"]["E_mo_dir"] for p in ok]),
+                "E_mo_pos_median": _median([p["errors"]["E_mo_pos"] for p in ok if "E_mo_pos" in p["errors"]]),
                 "opened_fraction": _mean([p["opened_fraction"] for p in ps]),
                 "type_correct": _mean([float(p["type_correct"]) for p in ok]),
                 "restored": _mean([float(p["restored"]) for p in ok]),
@@ -116,7 +118,8 @@ def bench_robot(split: str, per_category: int, work: Path) -> tuple[dict, list[t
     paper = {"E_mo_dir": "2.00 (Ditto 9.68)", "E_mo_pos": "1.13 (Ditto 5.21)"}
     target = {"success_rate": ">= 0.95", "E_mo_dir": "<= 0.05", "E_mo_pos": "<= 0.5", "wall_s_per_part": "< 20"}
     rows = [(k, f"{figures[k]:.4f}", paper.get(k, "-"), target.get(k, "")) for k in
-            ("success_rate", "E_mo_dir", "E_mo_pos", "angle_deg", "opened_fraction", "type_correct", "restored", "wall_s_per_part")]
+            ("success_rate", "E_mo_dir", "E_mo_pos", "E_mo_dir_median", "E_mo_pos_median", "angle_deg", "opened_fraction",
+             "type_correct", "restored", "wall_s_per_part")]
     rows += [(f"{c}: success / E_mo_dir / E_mo_pos / opened", f"{v['success_rate']:.2f} / {v['E_mo_dir']:.4f} / {v['E_mo_pos']:.4f} / "
               f"{v['opened_fraction']:.2f}", "-", "") for c, v in figures["per_category"].items()]
     rows.append(("actions", "ORACLE: chosen from ground truth", "", ""))
@@ -125,6 +128,10 @@ def bench_robot(split: str, per_category: int, work: Path) -> tuple[dict, list[t
 
 def _mean(xs) -> float:
     return float(np.mean(xs)) if xs else float("nan")
+
+
+def _median(xs) -> float:
+    return float(np.median(xs)) if xs else float("nan")
 
 
 STAGES = {"scan": bench_scan, "robot": bench_robot}
