@@ -76,12 +76,14 @@ def bench_scan(split: str, per_category: int, work: Path) -> tuple[dict, list[tu
     return figures, rows
 
 
-def _interact_one(job: tuple[str, int, str]) -> tuple[str, int, dict]:
+def interact_one(job: tuple) -> tuple[str, int, dict]:
+    """One oracle interaction (a worker process's job): (category, seed, work folder[, cup model])."""
     from drake_recon.interact_job import interact
     from drake_recon.objects.source import ObjectSource
 
-    category, seed, work = job
-    report = interact(ObjectSource(category=category, seed=seed), Path(work) / f"{category}_{seed}", seed=seed, replay=False, quiet=True)
+    category, seed, work, *cup = job
+    out = Path(work) / f"{category}_{seed}{'_' + cup[0] if cup else ''}"
+    report = interact(ObjectSource(category=category, seed=seed), out, seed=seed, replay=False, quiet=True, cup=cup[0] if cup else "force")
     return category, seed, report
 
 
@@ -89,7 +91,7 @@ def bench_robot(split: str, per_category: int, work: Path) -> tuple[dict, list[t
     """The oracle interaction loop over held-out objects, two worker processes."""
     jobs = [(c, s, str(work)) for c in CATEGORIES for s in seeds_of(split, per_category)]
     with multiprocessing.get_context("spawn").Pool(WORKERS) as pool:
-        reports = list(tqdm(pool.imap_unordered(_interact_one, jobs), total=len(jobs), desc="bench robot", unit="object", file=sys.stderr))
+        reports = list(tqdm(pool.imap_unordered(interact_one, jobs), total=len(jobs), desc="bench robot", unit="object", file=sys.stderr))
     parts = {c: [] for c in CATEGORIES}
     listing = []
     for category, seed, report in sorted(reports, key=lambda r: (CATEGORIES.index(r[0]), r[1])):

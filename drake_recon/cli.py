@@ -70,7 +70,7 @@ def cmd_interact(args) -> None:
 
     if not args.oracle:
         raise InputError("interact needs --oracle for now: the learned action selection comes with the interaction issue")
-    interact(_source(args), Path(args.out), seed=args.noise_seed, replay=not args.no_replay, quiet=args.quiet)
+    interact(_source(args), Path(args.out), seed=args.noise_seed, replay=not args.no_replay, quiet=args.quiet, cup=args.cup)
 
 
 def cmd_bench(args) -> None:
@@ -108,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--oracle", action="store_true", help="choose the actions from ground truth (said in the output)")
     p.add_argument("--noise-seed", type=int, default=0, help="seed of the depth noise and the localisation error")
     p.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay (replay.html)")
+    p.add_argument("--cup", choices=("force", "constraint"), default="force",
+                   help="suction model: SAP distance constraint or a spring LeafSystem (benchmarks/bench_cup_models.py)")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_interact)

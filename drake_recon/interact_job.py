@@ -89,7 +89,7 @@ def _drop_near(actions: list[Action], failed: Action) -> list[Action]:
 
 
 def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | None = None, replay: bool = True,
-             quiet: bool = False) -> dict:
+             quiet: bool = False, cup: str = "force") -> dict:
     say = (lambda *_: None) if quiet else (lambda m: print(f"[interact] {m}", file=sys.stderr, flush=True))
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -102,6 +102,7 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
 
     scenario = Scenario(object_dir=str(object_dir))
     scenario.robot.enabled = True
+    scenario.robot.suction.model = cup
     scenario.plant.time_step = 2e-3
     meshcat = None
     if replay:
@@ -142,6 +143,7 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
     fitted = [r for r in done if "errors" in r]
     report = {
         "oracle": True,
+        "cup_model": cup,
         "note": "ORACLE: action points and directions were chosen from ground truth",
         "object": source.describe(),
         "n_parts": len(results),

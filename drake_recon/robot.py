@@ -9,8 +9,13 @@ import dataclasses as dc
 from pathlib import Path
 
 import numpy as np
+from pydrake.common.value import AbstractValue
+from pydrake.math import RigidTransform
+from pydrake.multibody.math import SpatialForce, SpatialVelocity
 from pydrake.multibody.parsing import Parser
-from pydrake.multibody.plant import DistanceConstraintParams, MultibodyPlant
+from pydrake.multibody.plant import DistanceConstraintParams, ExternallyAppliedSpatialForce, MultibodyPlant
+from pydrake.multibody.tree import BodyIndex
+from pydrake.systems.framework import LeafSystem
 
 FETCH_SDF = Path(__file__).resolve().parent.parent / "sdf" / "fetch.sdf"
 BASE_JOINTS = ("base_x_joint", "base_y_joint", "base_theta_joint")
@@ -32,6 +37,7 @@ class SuctionConfig:
     rest_distance: float = 0.0005  # m; rest length of the constraint: the tip can swing this far about its anchor
     stiffness: float = 20000.0  # N/m; stiff enough that the cup tip stays within ~2 mm of its anchor at 40 N
     damping: float = 100.0  # N s/m
+    model: str = "force"  # "force" (a spring LeafSystem; tracks better, benchmarks/bench_cup_models.py) or "constraint"
 
 
 @dc.dataclass
@@ -57,30 +63,20 @@ def robot_only_plant() -> tuple[MultibodyPlant, object]:
     return plant, instance
 
 
-class SuctionCup:
-    """Attach, hold and release through one re-targetable distance constraint."""
+class _Cup:
+    """What both cup models share: where the tip is, and which surface it may seal on."""
 
-    def __init__(self, plant: MultibodyPlant, robot, anchor_body, config: SuctionConfig):
+    def __init__(self, plant: MultibodyPlant, robot, config: SuctionConfig):
         self.plant = plant
         self.config = config
         self.cup_body = plant.GetBodyByName(CUP_FRAME, robot)
-        # Declared on any object body; attach() re-targets it.
-        self.constraint = plant.AddDistanceConstraint(self.cup_body, np.zeros(3), anchor_body, np.zeros(3),
-                                                      config.rest_distance, config.stiffness, config.damping)
-
-    def reset(self, context) -> None:
-        """Constraints start active in a new context: switch the cup off."""
-        self.plant.SetConstraintActiveStatus(self.plant.GetMyMutableContextFromRoot(context), self.constraint, False)
-
-    def is_attached(self, context) -> bool:
-        return self.plant.GetConstraintActiveStatus(self.plant.GetMyContextFromRoot(context), self.constraint)
 
     def tip(self, context) -> tuple[np.ndarray, np.ndarray]:
         X = self.plant.EvalBodyPoseInWorld(self.plant.GetMyContextFromRoot(context), self.cup_body)
         return X.translation(), X.rotation().matrix()[:, 0]
 
-    def try_attach(self, context, query_object, object_bodies: dict) -> str | None:
-        """Seal onto the nearest object surface ahead of the cup; returns the body name, or None."""
+    def _surface_ahead(self, context, query_object, object_bodies: dict):
+        """(distance, body, p_BQ) of the nearest object surface within reach in front of the tip, or None."""
         p, axis = self.tip(context)
         best = None
         for sd in query_object.ComputeSignedDistanceToPoint(p, threshold=self.config.attach_distance + 0.02):
@@ -94,8 +90,33 @@ class SuctionCup:
         if best is None:
             return None
         distance, body, p_WN = best
+        p_BQ = self.plant.EvalBodyPoseInWorld(self.plant.GetMyContextFromRoot(context), body).inverse().multiply(p_WN)
+        return distance, body, p_BQ
+
+
+class SuctionCup(_Cup):
+    """The constraint model: one re-targetable distance constraint, solved by SAP with the contacts."""
+
+    def __init__(self, plant: MultibodyPlant, robot, anchor_body, config: SuctionConfig):
+        super().__init__(plant, robot, config)
+        # Declared on any object body; attach() re-targets it.
+        self.constraint = plant.AddDistanceConstraint(self.cup_body, np.zeros(3), anchor_body, np.zeros(3),
+                                                      config.rest_distance, config.stiffness, config.damping)
+
+    def reset(self, context) -> None:
+        """Constraints start active in a new context: switch the cup off."""
+        self.plant.SetConstraintActiveStatus(self.plant.GetMyMutableContextFromRoot(context), self.constraint, False)
+
+    def is_attached(self, context) -> bool:
+        return self.plant.GetConstraintActiveStatus(self.plant.GetMyContextFromRoot(context), self.constraint)
+
+    def try_attach(self, context, query_object, object_bodies: dict) -> str | None:
+        """Seal onto the nearest object surface ahead of the cup; returns the body name, or None."""
+        found = self._surface_ahead(context, query_object, object_bodies)
+        if found is None:
+            return None
+        distance, body, p_BQ = found
         plant_context = self.plant.GetMyMutableContextFromRoot(context)
-        p_BQ = self.plant.EvalBodyPoseInWorld(plant_context, body).inverse().multiply(p_WN)
         rest = max(self.config.rest_distance, distance)  # no spring snap when sealing short of the surface
         self.plant.SetDistanceConstraintParams(plant_context, self.constraint, DistanceConstraintParams(
             self.cup_body.index(), np.zeros(3), body.index(), p_BQ, rest, self.config.stiffness, self.config.damping))
@@ -114,3 +135,72 @@ class SuctionCup:
 
     def release(self, context) -> None:
         self.plant.SetConstraintActiveStatus(self.plant.GetMyMutableContextFromRoot(context), self.constraint, False)
+
+
+@dc.dataclass
+class _Seal:
+    body: int = -1  # body index of the part held; -1 when the cup is off
+    p_BQ: tuple = (0.0, 0.0, 0.0)
+
+
+class ForceCup(_Cup, LeafSystem):
+    """The force model: a LeafSystem writing a zero-length spring-damper between the tip and its
+    anchor into the plant's ``applied_spatial_force`` port (explicit in the step, unlike SAP's constraint)."""
+
+    def __init__(self, plant: MultibodyPlant, robot, config: SuctionConfig):
+        LeafSystem.__init__(self)
+        _Cup.__init__(self, plant, robot, config)
+        self._seal = self.DeclareAbstractState(AbstractValue.Make(_Seal()))
+        self.poses = self.DeclareAbstractInputPort("body_poses", AbstractValue.Make([RigidTransform()]))
+        self.velocities = self.DeclareAbstractInputPort("body_spatial_velocities", AbstractValue.Make([SpatialVelocity()]))
+        self.DeclareAbstractOutputPort("spatial_forces", lambda: AbstractValue.Make([ExternallyAppliedSpatialForce()]), self._forces)
+
+    def _spring(self, context):
+        seal = context.get_abstract_state(self._seal).get_value()
+        if seal.body < 0:
+            return None
+        X = self.poses.Eval(context)
+        V = self.velocities.Eval(context)
+        a, b = int(self.cup_body.index()), seal.body
+        p_P, p_Q = X[a].translation(), X[b].multiply(np.asarray(seal.p_BQ))
+        v_P = V[a].translational()
+        v_Q = V[b].translational() + np.cross(V[b].rotational(), p_Q - X[b].translation())
+        F = self.config.stiffness * (p_Q - p_P) + self.config.damping * (v_Q - v_P)  # on the cup, toward the anchor
+        return seal, F, X[b]
+
+    def _forces(self, context, output) -> None:
+        spring = self._spring(context)
+        out = []
+        if spring is not None:
+            seal, F, X_WB = spring
+            for body, force, p in ((self.cup_body.index(), F, np.zeros(3)), (seal.body, -F, np.asarray(seal.p_BQ))):
+                f = ExternallyAppliedSpatialForce()
+                f.body_index = BodyIndex(int(body))
+                f.p_BoBq_B = p
+                f.F_Bq_W = SpatialForce(np.zeros(3), force)
+                out.append(f)
+        output.set_value(out)
+
+    def reset(self, context) -> None:
+        self.release(context)
+
+    def is_attached(self, context) -> bool:
+        return self.GetMyContextFromRoot(context).get_abstract_state(self._seal).get_value().body >= 0
+
+    def try_attach(self, context, query_object, object_bodies: dict) -> str | None:
+        found = self._surface_ahead(context, query_object, object_bodies)
+        if found is None:
+            return None
+        _, body, _ = found
+        # Anchor where the tip is now, in the part's frame: the spring starts unstretched.
+        p, _ = self.tip(context)
+        p_BQ = self.plant.EvalBodyPoseInWorld(self.plant.GetMyContextFromRoot(context), body).inverse().multiply(p)
+        self.GetMyMutableContextFromRoot(context).get_mutable_abstract_state(self._seal).set_value(_Seal(int(body.index()), tuple(p_BQ)))
+        return body.name()
+
+    def holding_force(self, context) -> float:
+        spring = self._spring(self.GetMyContextFromRoot(context))
+        return 0.0 if spring is None else float(np.linalg.norm(spring[1]))
+
+    def release(self, context) -> None:
+        self.GetMyMutableContextFromRoot(context).get_mutable_abstract_state(self._seal).set_value(_Seal())

@@ -22,7 +22,8 @@ from pydrake.systems.framework import Context, Diagram, DiagramBuilder
 from pydrake.systems.sensors import CameraInfo, RgbdSensor
 
 from drake_recon.config import CameraConfig, ScanConfig
-from drake_recon.robot import ARM_JOINTS, BASE_JOINTS, CAMERA_FRAME, TUCKED_ARM, RobotConfig, SuctionCup, add_fetch
+from drake_recon.robot import (ARM_JOINTS, BASE_JOINTS, CAMERA_FRAME, TUCKED_ARM, ForceCup, RobotConfig, SuctionCup,
+                               add_fetch)
 from drake_recon.errors import InputError
 from drake_recon.objects.export import JSON_NAME, SDF_NAME
 from drake_recon.objects.ground_truth import GroundTruth
@@ -57,7 +58,7 @@ class World:
     scenario: Scenario
     object_instance: object = None
     robot: object = None  # the Fetch's model instance, when the scenario has the robot
-    suction: SuctionCup | None = None
+    suction: SuctionCup | ForceCup | None = None
     visualizer: MeshcatVisualizer | None = None  # records the replay when the world has a Meshcat
 
     def new_context(self) -> Context:
@@ -136,7 +137,12 @@ def build_world(scenario: Scenario, meshcat=None) -> World:
     robot = suction = None
     if scenario.robot.enabled:
         robot = add_fetch(plant)
-        suction = SuctionCup(plant, robot, plant.GetBodyByName("body", instance), scenario.robot.suction)
+        if scenario.robot.suction.model == "force":
+            suction = ForceCup(plant, robot, scenario.robot.suction)
+        elif scenario.robot.suction.model == "constraint":
+            suction = SuctionCup(plant, robot, plant.GetBodyByName("body", instance), scenario.robot.suction)
+        else:
+            raise InputError(f"unknown suction model {scenario.robot.suction.model!r}; use 'constraint' or 'force'")
         _set_default_posture(plant, robot, scenario.robot.base_pose)
     plant.Finalize()
     if robot is not None:  # primitives of a folded arm touch each other; the robot never collides with itself
@@ -157,6 +163,11 @@ def build_world(scenario: Scenario, meshcat=None) -> World:
         builder.Connect(plant.get_state_output_port(robot), controller.state_port)
         builder.Connect(controller.get_output_port(), plant.get_actuation_input_port(robot))
         builder.ExportInput(controller.command_port, "robot_command")
+        if isinstance(suction, ForceCup):
+            builder.AddNamedSystem("suction_cup", suction)
+            builder.Connect(plant.get_body_poses_output_port(), suction.poses)
+            builder.Connect(plant.get_body_spatial_velocities_output_port(), suction.velocities)
+            builder.Connect(suction.get_output_port(), plant.get_applied_spatial_force_input_port())
         builder.ExportOutput(plant.get_state_output_port(robot), "robot_state")
 
     visualizer = None

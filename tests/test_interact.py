@@ -9,10 +9,11 @@ from drake_recon.objects.source import ObjectSource
 from conftest import scan_with
 
 
-def test_oracle_interaction_opens_fits_and_restores_a_drawer(tmp_path, capsys):
-    assert main(["interact", "--category", "table", "--seed", "2", "--oracle", "--out", str(tmp_path)]) == 0
+@pytest.mark.parametrize("cup", ["force", "constraint"])
+def test_oracle_interaction_opens_fits_and_restores_a_drawer(tmp_path, capsys, cup):
+    assert main(["interact", "--category", "table", "--seed", "2", "--oracle", "--cup", cup, "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "interact.json").read_text())
-    assert report["oracle"] is True and "ORACLE" in report["note"]
+    assert report["oracle"] is True and "ORACLE" in report["note"] and report["cup_model"] == cup
     assert "ORACLE MODE" in capsys.readouterr().err
     part = report["parts"][0]
     assert part["success"] and part["type_correct"] and part["restored"]
