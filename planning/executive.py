@@ -28,12 +28,14 @@ from planning.scene import JointPath, PlanningScene
 TICK = 0.02  # s, the executive's rate (the controller runs at the plant's step)
 WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
 GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
+APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
 
 
 @dc.dataclass
 class PullConfig:
     approach_offset: float = 0.06  # m; pre-contact pose this far off the surface
     approach_speed: float = 0.05  # m/s
+    search_depth: float = 0.02  # m pressed further when the first press found no surface
     pull_speed: float = 0.08  # m/s; the impedance target advances along the pull direction at this speed
     lead: float = 0.05  # m; ...but never more than this ahead of the cup: k_along * lead stays under the cup limit
     k_along: float = 500.0
@@ -139,14 +141,19 @@ class Executive:
             self._send(q, v)
             self._step()
 
-    def move_to(self, q_goal: np.ndarray, tolerance: float = 0.01, patience: float = 2.0) -> None:
-        """A planned joint move, then holding the goal until the joints settle within ``tolerance``."""
+    def move_to(self, q_goal: np.ndarray, tolerance: float = 0.01, patience: float = 2.0) -> bool:
+        """A planned joint move, then holding the goal until the joints settle within ``tolerance``;
+        False (and no motion) when no collision-free path was found."""
         self.scene.sync(self.believed_parts, self.q())
-        self.run_path(self.scene.plan_path(self.q(), q_goal))
+        path = self.scene.plan_path(self.q(), q_goal)
+        if path is None:
+            return False
+        self.run_path(path)
         t0 = self.now()
         while np.max(np.abs(self.q() - q_goal)) > tolerance and self.now() - t0 < patience:
             self._send(q_goal, np.zeros(self.n))
             self._step()
+        return True
 
     def look_at(self, target: np.ndarray) -> None:
         """Aim the head camera at a world point: pan, then tilt, from the head links' kinematics."""
@@ -207,7 +214,8 @@ class Executive:
         arm = [self.scene.idx[j] for j in ARM_JOINTS]
         q_drive = q_pre.copy()
         q_drive[arm] = TUCKED_ARM  # drive with the arm folded, then reach
-        self.move_to(q_drive)
+        if not self.move_to(q_drive):
+            return False
         if c0 is not None:
             self.look_at(point)
             self.settle(0.4)
@@ -219,7 +227,12 @@ class Executive:
         q_fixed = self.scene.solve_ik(pre, -d, seed, fix_base=True, q_nominal=seed)
         if q_fixed is None:  # from where the base truly stands the arm cannot make it
             return False
-        self.move_to(q_fixed)
+        # Come in along the approach axis from farther out, so the arm does not sweep over the part.
+        q_out = self.scene.solve_ik(pre + APPROACH_OUT * d, -d, q_fixed, fix_base=True, q_nominal=q_fixed)
+        if q_out is not None and not self.move_to(q_out):
+            return False
+        if not self.move_to(q_fixed):
+            return False
         return bool(np.linalg.norm(self.cup()[0] - pre) < 0.02)
 
     def _follows(self, q_start: np.ndarray, points, cup_axis: np.ndarray, max_step: float = 0.6, margin: float = 0.08) -> bool:
@@ -247,16 +260,23 @@ class Executive:
         c = self.config
         d = np.asarray(pull_dir, float)
         start, _ = self.cup()
-        goal = point - PAPER.press_depth * d
-        length = float(np.linalg.norm(goal - start))
-        t0 = self.now()
-        while self.now() - t0 < length / c.approach_speed + 0.5:
-            s = min((self.now() - t0) * c.approach_speed / max(length, 1e-6), 1.0)
-            self._send(self.q_ref, np.zeros(self.n), cup_target=start + s * (goal - start), pull_dir=d,
-                       k_along=600.0, k_across=600.0, f_max=25.0)
-            self._step()
-        query = self.world.diagram.GetOutputPort("query_object").Eval(self.context)
-        return self.world.suction.try_attach(self.context, query, self.world.object_bodies)
+        query_port = self.world.diagram.GetOutputPort("query_object")
+        # The press, then (when the cup felt nothing) up to c.search_depth further: the scanned point
+        # and the localisation can be off by a few millimetres.
+        for depth in (PAPER.press_depth, PAPER.press_depth + c.search_depth):
+            goal = point - depth * d
+            length = float(np.linalg.norm(goal - start))
+            t0 = self.now()
+            while self.now() - t0 < length / c.approach_speed + 0.5:
+                s = min((self.now() - t0) * c.approach_speed / max(length, 1e-6), 1.0)
+                self._send(self.q_ref, np.zeros(self.n), cup_target=start + s * (goal - start), pull_dir=d,
+                           k_along=600.0, k_across=600.0, f_max=25.0)
+                self._step()
+            body = self.world.suction.try_attach(self.context, query_port.Eval(self.context), self.world.object_bodies)
+            if body is not None:
+                return body
+            start, _ = self.cup()
+        return None
 
     # --- pull -----------------------------------------------------------------------------
     def capture(self) -> View:
@@ -276,8 +296,9 @@ class Executive:
         return pts * self.scale_norm
 
     # --- scanning and localisation ---------------------------------------------------------
-    def drive_to_view(self, eye: np.ndarray, target: np.ndarray) -> None:
-        """Put the head camera near ``eye`` looking at ``target``: base, torso, then head."""
+    def drive_to_view(self, eye: np.ndarray, target: np.ndarray) -> bool:
+        """Put the head camera near ``eye`` looking at ``target``: base, torso, then head; False when
+        no collision-free way there was found."""
         q = self.q_ref.copy()
         idx = self.scene.idx
         for j, v in zip(ARM_JOINTS, TUCKED_ARM):
@@ -290,9 +311,11 @@ class Executive:
         q[idx["base_x_joint"]] += eye[0] - cam[0, 3]
         q[idx["base_y_joint"]] += eye[1] - cam[1, 3]
         q[idx[TORSO_JOINT]] = float(np.clip(eye[2] - cam[2, 3], 0.0, 0.38))
-        self.move_to(q)
+        if not self.move_to(q):
+            return False
         self.look_at(target)
         self.settle(0.6)
+        return True
 
     def scan_object(self, n_points: int | None = None) -> Scan:
         """The paper's three-view scan with the head camera: from where the robot stands, then
@@ -306,7 +329,8 @@ class Executive:
         views = [first]
         for X in self.scanner.side_views(first.points, first.X_WC):
             lo, hi = first.points.min(0), first.points.max(0)
-            self.drive_to_view(X[:3, 3], (lo + hi) / 2)
+            if not self.drive_to_view(X[:3, 3], (lo + hi) / 2):
+                continue  # fuse the views the robot could take
             view = self.capture()
             T = register(view.points, first.points)
             views.append(dc.replace(view, points=view.points @ T[:3, :3].T + T[:3, 3], X_WC=T @ view.X_WC))

@@ -150,8 +150,9 @@ class PlanningScene:
         return result.GetSolution(q)[s:s + self.n]
 
     # --- joint paths ----------------------------------------------------------------------
-    def plan_path(self, q_start: np.ndarray, q_goal: np.ndarray, step: float = 0.05) -> JointPath:
-        """A collision-checked joint path; folds the arm first when the direct one collides."""
+    def plan_path(self, q_start: np.ndarray, q_goal: np.ndarray, step: float = 0.05) -> JointPath | None:
+        """A collision-checked joint path; folds the arm first when the direct one collides; None
+        when that collides too."""
         waypoints = [q_start, q_goal]
         if not self.edge_free(q_start, q_goal, step):
             tucked_start, tucked_goal = q_start.copy(), q_goal.copy()
@@ -159,6 +160,8 @@ class PlanningScene:
                 tucked_start[self.idx[name]] = value
                 tucked_goal[self.idx[name]] = value
             waypoints = [q_start, tucked_start, tucked_goal, q_goal]
+            if not all(self.edge_free(a, b, step) for a, b in zip(waypoints[1:], waypoints[2:])):
+                return None
         return self.time_parametrise(waypoints)
 
     def edge_free(self, qa, qb, step: float) -> bool:
