@@ -2,8 +2,9 @@
 
 The pattern is the "hardware station" of Drake-based manipulation code: a typed scenario
 (loadable from YAML with ``yaml_load_typed``) holding Drake's own config structs, and a
-single ``build_world`` that adds the plant, the scene graph, the renderer and the object.
-The robot (a later stage) is added to the same plant by ``build_world`` before Finalize.
+single ``build_world`` that adds the plant, the scene graph, the renderer and the object,
+and, with ``robot.enabled``, the Fetch, its controller and the suction cup, with the scanning
+camera on the robot's head.
 """
 
 

@@ -97,9 +97,6 @@ class Executive:
         q[self.base] -= self.base_error
         return q
 
-    def v(self) -> np.ndarray:
-        return self.world.diagram.GetOutputPort("robot_state").Eval(self.context)[self.n:].copy()
-
     def belief_to_true(self) -> np.ndarray:
         """4x4 from the believed world frame to the true one (the base's pose error)."""
         return _planar(self._true_q()[self.base]) @ np.linalg.inv(_planar(self.q()[self.base]))
