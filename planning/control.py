@@ -68,30 +68,24 @@ class FetchController(LeafSystem):
         self.plant.SetPositionsAndVelocities(self.context, x)
         tau = -self.plant.CalcGravityGeneralizedForces(self.context)
         joint = self.kp * (cmd.q_ref - q) + self.kd * (cmd.v_ref - v)
-        if cmd.cup_target is None:
-            tau += joint
-        else:
-            tau += joint
-            tau[self.arm] -= joint[self.arm]
-            J = self.plant.CalcJacobianTranslationalVelocity(self.context, JacobianWrtVariable.kV, self.cup_frame,
-                                                             np.zeros(3), self.plant.world_frame(), self.plant.world_frame())
-            Ja = J[:, self.arm]
-            p = self.plant.CalcPointsPositions(self.context, self.cup_frame, np.zeros(3), self.plant.world_frame()).ravel()
+        tau += joint
+        if cmd.cup_target is not None:
+            tau[self.arm] -= joint[self.arm]  # the arm answers to the impedance alone
+            world = self.plant.world_frame()
+            J = self.plant.CalcJacobianSpatialVelocity(self.context, JacobianWrtVariable.kV, self.cup_frame, np.zeros(3), world, world)
+            Jw, Jv = J[:3], J[3:]
+            X = self.plant.CalcRelativeTransform(self.context, world, self.cup_frame)
             d = cmd.pull_dir / np.linalg.norm(cmd.pull_dir)
             K = cmd.k_along * np.outer(d, d) + cmd.k_across * (np.eye(3) - np.outer(d, d))
-            F = K @ (cmd.cup_target - p) - cmd.d_task * (J @ v)
+            F = K @ (cmd.cup_target - X.translation()) - cmd.d_task * (Jv @ v)
             norm = np.linalg.norm(F)
             if norm > cmd.f_max:
                 F *= cmd.f_max / norm
             # No null-space posture term: a kinematic null-space projection is not dynamically
             # consistent, and its leak pressed the cup across the part's path (up to 40 N, measured).
-            tau[self.arm] += Ja.T @ F
             # Orientation: the cup axis (gripper +x) follows -pull_dir. A point cup transmits no
             # torque, but the gripper behind it must not lean on a part that turns under it.
-            Jw = self.plant.CalcJacobianSpatialVelocity(self.context, JacobianWrtVariable.kV, self.cup_frame, np.zeros(3),
-                                                        self.plant.world_frame(), self.plant.world_frame())[:3, self.arm]
-            axis = self.plant.CalcRelativeTransform(self.context, self.plant.world_frame(), self.cup_frame).rotation().matrix()[:, 0]
-            torque = cmd.k_rot * np.cross(axis, -d) - cmd.d_rot * (Jw @ v[self.arm])
-            tau[self.arm] += Jw.T @ torque
+            torque = cmd.k_rot * np.cross(X.rotation().matrix()[:, 0], -d) - cmd.d_rot * (Jw @ v)
+            tau[self.arm] += Jv[:, self.arm].T @ F + Jw[:, self.arm].T @ torque
         u = np.clip(tau[self.act_dof], -self.effort, self.effort)
         output.SetFromVector(u)
