@@ -215,7 +215,6 @@ def _interact_part(exe: Executive, world: World, gt: GroundTruth, part: PartTrut
             _, axis = exe.cup()
             exe.approach_and_seal(np.asarray(rec.cup_path[-1]) + 0.005 * axis, -axis)
         if world.suction.is_attached(exe.context):
-            exe.hold_here()
             exe.push_back(np.asarray(rec.cup_path))
         exe.release_and_retreat()
         timing["restore_s"] = time.perf_counter() - tr

@@ -55,9 +55,7 @@ class PullConfig:
 
 @dc.dataclass
 class PullRecord:
-    ok: bool
-    reason: str
-    times: list = dc.field(default_factory=list)
+    reason: str = ""
     cup_path: list = dc.field(default_factory=list)  # the cup tip in the world, from the robot's own kinematics
     max_force: float = 0.0
     n_rescans: int = 0
@@ -82,8 +80,8 @@ class Executive:
         robot = world.scenario.robot
         self.drift_sigma = np.array([robot.localisation_sigma_xy, robot.localisation_sigma_xy,
                                      np.deg2rad(robot.localisation_sigma_yaw_deg)])
-        # What the planner assumes of the object: every part closed, unless the robot itself left
-        # one open (it knows from its own fit). Never the simulator's joint state.
+        # What the planner assumes of the object's joints: every part closed (each is pushed back
+        # before the next move). Never the simulator's joint state.
         self.believed_parts: dict[str, float] = {}
         self.q_ref = self.q().copy()
         self._send(self.q_ref, np.zeros(self.n))
@@ -324,9 +322,9 @@ class Executive:
         if len(first.points) < 200:
             raise InputError("empty scan: the head camera sees no object from where the robot stands")
         views = [first]
+        center = (first.points.min(0) + first.points.max(0)) / 2
         for X in self.scanner.side_views(first.points, first.X_WC):
-            lo, hi = first.points.min(0), first.points.max(0)
-            if not self.drive_to_view(X[:3, 3], (lo + hi) / 2):
+            if not self.drive_to_view(X[:3, 3], center):
                 continue  # fuse the views the robot could take
             view = self.capture()
             T = register(view.points, first.points)
@@ -348,7 +346,7 @@ class Executive:
         c = self.config
         suction = self.world.suction
         d = np.asarray(pull_dir, float) / np.linalg.norm(pull_dir)
-        rec = PullRecord(ok=False, reason="")
+        rec = PullRecord()
         ref, _ = self.cup()
         last_cloud = self.head_cloud()
         t0 = self.now()
@@ -356,7 +354,6 @@ class Executive:
         recent: list[float] = []
         while True:
             p, _ = self.cup()
-            rec.times.append(self.now() - t0)
             rec.cup_path.append(p.tolist())
             if len(rec.cup_path) > WINDOW:
                 # The motion itself steers the pull (DESIGN.md section 8), from the displacement over a
@@ -384,26 +381,21 @@ class Executive:
             recent.append(force)
             steady = float(np.median(recent[-GUARD_TICKS:]))  # transients at the start of a motion do not count
             if len(recent) >= GUARD_TICKS and steady > c.force_guard * suction.config.max_force:
-                rec.ok, rec.reason = True, f"force guard at {steady:.0f} N"  # the part or the arm resists: stop, still holding
+                rec.reason = f"force guard at {steady:.0f} N"  # the part or the arm resists: stop, still holding
                 break
             if self.now() >= next_scan:
                 cloud = self.head_cloud()
                 rec.n_rescans += 1
                 next_scan += PAPER.rescan_period_s
                 if chamfer(cloud, last_cloud) < PAPER.stop_chamfer:
-                    rec.ok, rec.reason = True, "stopped moving (consecutive scans agree)"
+                    rec.reason = "stopped moving (consecutive scans agree)"
                     break
                 last_cloud = cloud
             if self.now() - t0 > c.time_limit:
-                rec.ok, rec.reason = True, "time limit"
+                rec.reason = "time limit"
                 break
         rec.sim_s = self.now() - t0
         return rec
-
-    def hold_here(self) -> None:
-        """Hold the cup where it is (the part stays open while the opened state is scanned)."""
-        p, _ = self.cup()
-        self._send(self.q_ref, np.zeros(self.n), cup_target=p, pull_dir=np.array([1.0, 0, 0]), k_along=800.0, k_across=800.0, f_max=60.0)
 
     def push_back(self, cup_path: np.ndarray, overshoot: float = 0.015) -> None:
         """Drive the cup back along the recorded path, then a little past its start to seat the part."""
