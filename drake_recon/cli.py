@@ -79,6 +79,21 @@ def cmd_bench(args) -> None:
     run_bench(args.stage, args.split, args.per_category, Path(args.out))
 
 
+def cmd_data(args) -> None:
+    from perception.interaction_data import InteractionDataConfig, build_dataset
+
+    files = build_dataset(Path(args.out), InteractionDataConfig(split=args.split, per_category=args.per_category,
+                                                               masked_states=args.masked_states, workers=args.workers))
+    print(f"{len(files)} objects in {args.out}")
+
+
+def cmd_train(args) -> None:
+    from perception.train_interaction import TrainConfig, train
+
+    train(TrainConfig(data=args.data, out=args.out, epochs_critic=args.epochs_critic, epochs_joint=args.epochs_joint,
+                      batch=args.batch, seed=args.seed), quiet=args.quiet)
+
+
 def cmd_demo(args) -> None:
     from drake_recon.scan_job import demo
 
@@ -120,6 +135,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--per-category", type=int, default=3)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("data", help="build a network's training data from generated objects (resumable)")
+    p.add_argument("kind", choices=("interaction",))
+    p.add_argument("--split", choices=("train", "test"), default="train")
+    p.add_argument("--per-category", type=int, default=40)
+    p.add_argument("--masked-states", type=int, default=2, help="states per object with reconstructed parts masked out")
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", default="data/interaction")
+    p.set_defaults(func=cmd_data)
+
+    p = sub.add_parser("train", help="train a network on its data; weights, loss log and model card go to models/")
+    p.add_argument("kind", choices=("interaction",))
+    p.add_argument("--data", default="data/interaction")
+    p.add_argument("--out", default="models/interaction.pt")
+    p.add_argument("--epochs-critic", type=int, default=8, help="phase 1: the critic alone")
+    p.add_argument("--epochs-joint", type=int, default=12, help="phase 2: all decoders under the critic's guidance")
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("demo", help="the main job on the embedded default object")
     p.add_argument("--out", default="runs/demo")

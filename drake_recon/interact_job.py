@@ -15,13 +15,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from drake_recon.config import PAPER
 from drake_recon.objects.ground_truth import GroundTruth, PartTruth
 from drake_recon.objects.source import ObjectSource
 from drake_recon.world import Scenario, World, build_world
-from perception.interaction_rules import cone_directions, normalise_per_part, raw_scores
+from perception.interaction_rules import rule_labels, sealable
 from perception.scanning import Scan, Scanner
 from planning.executive import Executive, PullConfig
 from planning.motion_fit import axis_errors, fit_motion
@@ -30,8 +29,6 @@ from planning.scene import PlanningScene
 MAX_ATTEMPTS = 3  # actions per part before it is reported as failed
 MIN_OPENED = 0.1  # evaluation: share of the joint range a successful pull opens at least
 MIN_TRAVEL = 0.05  # m; the robot retries elsewhere when its cup moved less than this
-CUP_PATCH = 0.025  # m; radius of the flat patch a 40 mm cup needs to seal
-CUP_CLEARANCE = 0.045  # m; nothing may stand out of the surface this close: the cup is 4 cm wide, the gripper box sits 7 cm back
 TRIM_START, TRIM_END = 3, 5  # ticks of the recorded pull left out of the fit
 
 
@@ -42,46 +39,20 @@ class Action:
     score: float
 
 
-def sealable(points: np.ndarray, normals: np.ndarray, radius: float = CUP_PATCH) -> np.ndarray:
-    """Points where a suction cup can seal: a flat patch of the cup's size around them (so not on
-    a handle bar, an edge or a corner), and nothing standing out of the surface within the
-    cup's reach (a handle beside the cup would catch it); from the scan alone."""
-    tree = cKDTree(points)
-    ok = np.zeros(len(points), bool)
-    clearance = tree.query_ball_point(points, CUP_CLEARANCE)
-    for i, nb in enumerate(tree.query_ball_point(points, radius)):
-        if len(nb) < 4:  # 8,192 points leave ~1.5 cm between neighbours
-            continue
-        n = normals[i]
-        flat = np.abs((points[nb] - points[i]) @ n) < 0.01  # the depth noise is a few mm; a handle stands 3-5 cm off
-        clear = np.max((points[clearance[i]] - points[i]) @ n) < 0.015
-        ok[i] = clear and np.mean((normals[nb] @ n > 0.8) & flat) > 0.85
-    return ok
-
-
 def oracle_actions(scan: Scan, gt: GroundTruth, part_index: int, rng: np.random.Generator, n_dirs: int = 10) -> list[Action]:
     """Candidate pulls on one part, best first, from ground truth (the oracle's only use of it)."""
-    part = gt.parts[part_index]
-    # Sealable on the whole cloud, and the cup's patch all on this part: a point by the seam
-    # between two drawers would seal on both.
-    ok = sealable(scan.points, scan.normals) & (scan.part_ids == part_index) & ~scan.interior
-    tree = cKDTree(scan.points)
-    for i in np.flatnonzero(ok):
-        ok[i] = np.all(scan.part_ids[tree.query_ball_point(scan.points[i], CUP_PATCH)] == part_index)
-    pts, nrm = scan.points[ok], scan.normals[ok]
-    if len(pts) == 0:
+    j = gt.parts[part_index].joint
+    on = (scan.part_ids == part_index) & ~scan.interior
+    ok = sealable(scan.points, scan.normals, scan.part_ids) & on
+    if not ok.any():
         return []
-    mean_n = nrm.mean(0)
-    dirs = cone_directions(mean_n, n_dirs, rng)
-    j = part.joint
-    s = normalise_per_part(raw_scores(pts, dirs, j.type, j.origin_world, j.direction_world))
-    # The cup seals on a face it presses against: the pull must leave that face, not graze it.
-    facing = (nrm @ dirs.T) > np.cos(np.deg2rad(35.0))
-    s = np.where(facing, s, -1.0)
+    dirs, s = rule_labels(scan.points[on], scan.normals[on], np.zeros(on.sum(), int), {0: (j.type, j.origin_world, j.direction_world)},
+                          ok[on], rng, n_dirs)
+    pts = scan.points[on]
     best = np.argmax(s, axis=1)
     score = s[np.arange(len(pts)), best]
     order = np.argsort(-score)
-    return [Action(pts[i].astype(float), dirs[best[i]], float(score[i])) for i in order if score[i] > 0]
+    return [Action(pts[i].astype(float), dirs[i, best[i]], float(score[i])) for i in order if score[i] > 0]
 
 
 def _drop_near(actions: list[Action], failed: Action) -> list[Action]:

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from drake_recon.cli import main
-from drake_recon.interact_job import interact, oracle_actions, sealable
+from drake_recon.interact_job import interact, oracle_actions
+from perception.interaction_rules import sealable
 from drake_recon.objects.source import ObjectSource
 from conftest import scan_with
 

@@ -1,0 +1,110 @@
+"""Training data of the interaction network: scans of generated objects with rule labels.
+
+Per object (training seeds, all seven categories): the rest-state scan C0, plus states
+the loop produces after it has reconstructed some parts: those parts' points removed and
+the static interior their opening revealed added (C0 <- (C0 minus P0) plus P^2), down to
+the static body alone, where every label is 0 (what teaches termination). Each state is
+4,096 FPS points in the scan's own normalised frame (its bounding box into the unit box,
+as the robot normalises C0), with the noise model on, and K = 10 rule-scored pull
+directions per point. One ``.npz`` per object, written atomically, so a killed build
+resumes where it stopped; objects run in parallel worker processes.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import multiprocessing
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from drake_recon.config import PAPER
+from drake_recon.objects.categories import CATEGORIES, generate, seeds_of, split_of
+from drake_recon.objects.export import write_object
+from drake_recon.objects.model import normalisation
+from drake_recon.world import Scenario, build_world
+from perception.interaction_rules import rule_labels, sealable
+from perception.sampling import farthest_point_indices
+from perception.scanning import Scanner
+
+
+@dc.dataclass
+class InteractionDataConfig:
+    split: str = "train"
+    per_category: int = 40
+    masked_states: int = 2  # states with parts masked out, besides the rest state
+    n_dirs: int = 10  # labelled pull directions per point
+    n_points: int = PAPER.n_points
+    workers: int = 2
+
+
+def scan_frame(points: np.ndarray) -> np.ndarray:
+    """T_NS: the cloud's own bounding box into the unit box (the robot knows no better frame)."""
+    return normalisation(np.stack([points.min(0), points.max(0)]))
+
+
+def object_states(category: str, seed: int, config: InteractionDataConfig) -> dict[str, np.ndarray]:
+    """All labelled states of one generated object, stacked."""
+    rng = np.random.default_rng([CATEGORIES.index(category), seed, 7])
+    with tempfile.TemporaryDirectory(prefix="interaction_data_") as tmp:
+        gt = write_object(generate(category, seed), Path(tmp), split=split_of(seed))
+        world = build_world(Scenario(object_dir=tmp))
+        scanner = Scanner(world)
+        context = world.diagram.CreateDefaultContext()
+        c0 = scanner.scan(context, rng)
+        moving = [k for k, p in enumerate(gt.parts) if p.joint is not None and not p.behind]
+        revealed = {}
+        masks = [()] + [tuple(sorted(rng.choice(moving, size=rng.integers(1, len(moving) + 1), replace=False)))
+                        for _ in range(config.masked_states if moving else 0)]
+        for k in sorted({k for m in masks for k in m}):
+            context = world.diagram.CreateDefaultContext()
+            world.set_open_fractions(context, {gt.parts[k].name: 1.0})
+            ck = scanner.scan(context, rng)
+            keep = ck.interior & (ck.part_ids == 0)  # P^2: newly seen static interior
+            revealed[k] = (ck.points[keep], ck.normals[keep], ck.part_ids[keep])
+    T_NS = scan_frame(c0.points)
+    joints = {k: (gt.parts[k].joint.type, gt.parts[k].joint.origin_world, gt.parts[k].joint.direction_world) for k in moving}
+    out = {key: [] for key in ("xyz", "normals", "part_ids", "dirs", "scores")}
+    for masked in masks:
+        keep = ~np.isin(c0.part_ids, masked)
+        pts = np.concatenate([c0.points[keep]] + [revealed[k][0] for k in masked])
+        nrm = np.concatenate([c0.normals[keep]] + [revealed[k][1] for k in masked])
+        ids = np.concatenate([c0.part_ids[keep]] + [revealed[k][2] for k in masked])
+        ok = sealable(pts, nrm, ids)
+        idx = farthest_point_indices(pts, config.n_points, rng)
+        live = {k: j for k, j in joints.items() if k not in masked}
+        dirs, scores = rule_labels(pts[idx], nrm[idx], ids[idx], live, ok[idx], rng, config.n_dirs)
+        out["xyz"].append((pts[idx] @ T_NS[:3, :3].T + T_NS[:3, 3]).astype(np.float32))
+        out["normals"].append(nrm[idx].astype(np.float32))
+        out["part_ids"].append(ids[idx].astype(np.int8))
+        out["dirs"].append(dirs.astype(np.float16))
+        out["scores"].append(scores.astype(np.float16))
+    return {k: np.stack(v) for k, v in out.items()}
+
+
+def _build_one(job) -> str:
+    category, seed, out, config = job
+    target = Path(out) / f"{category}_{seed}.npz"
+    arrays = object_states(category, seed, config)
+    partial = target.with_name(target.stem + ".part.npz")
+    np.savez_compressed(partial, **arrays)
+    partial.replace(target)
+    return target.name
+
+
+def build_dataset(out: Path, config: InteractionDataConfig) -> list[Path]:
+    """Write (or complete) the dataset under ``out``; returns its files."""
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(c, s, str(out), config) for c in CATEGORIES for s in seeds_of(config.split, config.per_category)]
+    todo = [j for j in jobs if not (out / f"{j[0]}_{j[1]}.npz").is_file()]
+    if len(todo) < len(jobs):
+        print(f"[data] resuming: {len(jobs) - len(todo)} of {len(jobs)} objects already built in {out}", file=sys.stderr)
+    if todo:
+        with multiprocessing.get_context("spawn").Pool(config.workers) as pool:
+            for _ in tqdm(pool.imap_unordered(_build_one, todo), total=len(todo), desc="interaction data", unit="object",
+                          file=sys.stderr):
+                pass
+    return [out / f"{c}_{s}.npz" for c, s, *_ in jobs]

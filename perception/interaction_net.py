@@ -1,0 +1,108 @@
+"""The interaction network (the paper's step 2): interactability map I and pull proposals.
+
+On the shared point backbone, three decoders as in the paper and the authors' release:
+the action-scoring critic (point feature + direction -> score in [0, 1]), the action
+proposal (point feature -> best pull direction) and the interactability decoder (point
+feature -> the critic's mean over sampled directions). Input is a cloud in the normalised
+frame (unit box centred at 0.5) with normals; the network sees xyz - 0.5 and the normal.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from drake_recon.errors import InputError
+from perception.backbone import BackboneConfig, PointBackbone, mlp
+
+MIN_POINTS = 64  # fewer points give the network nothing to work with
+FRAME_SLACK = 0.25  # normalised points may stand this far outside the unit box (noise, a part opened past the rest box)
+
+
+@dc.dataclass(frozen=True)
+class InteractionNetConfig:
+    backbone: BackboneConfig = BackboneConfig()
+    critic_width: int = 64
+    head_width: int = 256
+
+
+class InteractionNet(nn.Module):
+    def __init__(self, config: InteractionNetConfig = InteractionNetConfig()):
+        super().__init__()
+        self.config = config
+        c = config.backbone.out_channels
+        self.backbone = PointBackbone(config.backbone)
+        self.critic = nn.Sequential(mlp([c + 3, config.critic_width]), nn.Linear(config.critic_width, 1))
+        self.actor = nn.Sequential(mlp([c, config.head_width, config.head_width]), nn.Linear(config.head_width, 3))
+        self.interactability = nn.Sequential(mlp([c, config.head_width]), nn.Linear(config.head_width, 1))
+
+    def features(self, xyz: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3) normalised points and normals -> (B, N, C)."""
+        centred = xyz - 0.5
+        return self.backbone(centred, torch.cat([centred, normals], -1))
+
+    def score(self, feats: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        """Critic: (B, N, C) features and (B, N, K, 3) directions -> (B, N, K) in [0, 1]."""
+        f = feats.unsqueeze(2).expand(-1, -1, dirs.shape[2], -1)
+        return torch.sigmoid(self.critic(torch.cat([f, dirs], -1)).squeeze(-1))
+
+    def propose(self, feats: torch.Tensor) -> torch.Tensor:
+        return nn.functional.normalize(self.actor(feats), dim=-1)
+
+    def interactable(self, feats: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(self.interactability(feats).squeeze(-1))
+
+    @torch.no_grad()
+    def predict(self, points_norm: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """One cloud (N, 3) in the normalised frame with normals -> I (N,) and directions (N, 3)."""
+        check_cloud(points_norm, normals)
+        self.eval()
+        xyz = torch.as_tensor(points_norm, dtype=torch.float32)[None]
+        nrm = torch.as_tensor(normals, dtype=torch.float32)[None]
+        f = self.features(xyz, nrm)
+        return self.interactable(f)[0].numpy(), self.propose(f)[0].numpy()
+
+    def save(self, path: Path, card: dict) -> None:
+        torch.save({"config": dc.asdict(self.config), "state": self.state_dict(), "card": card}, path)
+
+    @staticmethod
+    def load(path: Path) -> "InteractionNet":
+        path = Path(path)
+        if not path.is_file():
+            raise InputError(f"no interaction weights at {path}: run `drake-recon train interaction`")
+        blob = torch.load(path, map_location="cpu", weights_only=False)
+        cfg = blob["config"]
+        net = InteractionNet(InteractionNetConfig(backbone=BackboneConfig(**{k: tuple(v) if isinstance(v, list) else v
+                                                                            for k, v in cfg["backbone"].items()}),
+                                                  critic_width=cfg["critic_width"], head_width=cfg["head_width"]))
+        net.load_state_dict(blob["state"])
+        net.card = blob.get("card", {})
+        return net.eval()
+
+
+def check_cloud(points_norm: np.ndarray, normals: np.ndarray) -> None:
+    """Refuse what the network cannot judge, with the reason, instead of guessing."""
+    p = np.asarray(points_norm)
+    if p.ndim != 2 or p.shape[1] != 3 or np.shape(normals) != p.shape:
+        raise InputError(f"the interaction network takes (N, 3) points and normals, got {p.shape} and {np.shape(normals)}")
+    if len(p) < MIN_POINTS:
+        raise InputError(f"the cloud has {len(p)} points; the interaction network needs at least {MIN_POINTS}")
+    if not (np.isfinite(p).all() and np.isfinite(normals).all()):
+        raise InputError("the cloud has NaN or infinite points or normals")
+    if p.min() < -FRAME_SLACK or p.max() > 1 + FRAME_SLACK:
+        raise InputError(f"the cloud spans {p.min():.2f}..{p.max():.2f}: not in the normalised frame (unit box at 0.5); "
+                         "normalise it first (perception.interaction_data.scan_frame)")
+
+
+def model_card_markdown(card: dict) -> str:
+    lines = [f"# {card['name']}", "", card["summary"], ""]
+    lines += [f"- **{k}**: {v}" for k, v in card["facts"].items()]
+    lines += ["", "## Validation (held-out training objects)", "", "| metric | value |", "|---|---|"]
+    lines += [f"| {k} | {v:.4f} |" for k, v in card["metrics"].items()]
+    lines += ["", "```json", json.dumps(card["config"], indent=1), "```", ""]
+    return "\n".join(lines)

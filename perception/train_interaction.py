@@ -1,0 +1,230 @@
+"""`drake-recon train interaction`: the critic first, then all three decoders under its guidance.
+
+Phase 1 fits the critic (MSE to the rule's score of each labelled direction). Phase 2 adds
+the proposal decoder (cosine loss to the best labelled direction, on points where some
+pull works) and the interactability decoder (MSE to the frozen critic's mean over 100
+directions sampled around that direction), with the paper's loss weights (1, 1, 50).
+Adam 1e-3, weight decay 1e-4, random rotation about the vertical (the authors' release).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses as dc
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from drake_recon.config import PAPER
+from drake_recon.errors import InputError
+from perception.interaction_net import InteractionNet, InteractionNetConfig, model_card_markdown
+
+LOSS_WEIGHTS = (1.0, 1.0, 50.0)  # critic, proposal, interactability (the paper)
+N_GUIDE_DIRS = 100  # directions over which the critic's mean is the interactability target
+PROPOSAL_SPREAD_DEG = 10.0  # cone of those directions around the best one: what a proposal's error spans
+GUIDE_POINTS = 512  # points per cloud that carry the interactability loss (the critic on 4,096 x 100 is too dear)
+
+
+@dc.dataclass
+class TrainConfig:
+    data: str = "data/interaction"
+    out: str = "models/interaction.pt"
+    epochs_critic: int = 8
+    epochs_joint: int = 12
+    batch: int = 8
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    val_share: float = 0.1  # objects (not states) held out for the model card's metrics
+    seed: int = 0
+    threads: int = 2
+
+
+@dc.dataclass
+class States:
+    xyz: np.ndarray
+    normals: np.ndarray
+    dirs: np.ndarray
+    scores: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+
+def load_states(files: list[Path]) -> States:
+    parts = [np.load(f) for f in files]
+    return States(*(np.concatenate([p[k] for p in parts]) for k in ("xyz", "normals", "dirs", "scores")))
+
+
+def split_files(data: Path, val_share: float) -> tuple[list[Path], list[Path]]:
+    files = sorted(p for p in data.glob("*.npz") if not p.name.endswith(".part.npz"))
+    if not files:
+        raise InputError(f"no training data in {data}: run `drake-recon data interaction --out {data}`")
+    by_cat: dict[str, list[Path]] = {}
+    for f in files:
+        by_cat.setdefault(f.stem.rsplit("_", 1)[0], []).append(f)
+    train, val = [], []
+    for fs in by_cat.values():
+        fs.sort(key=lambda f: int(f.stem.rsplit("_", 1)[1]))
+        n_val = max(1, round(val_share * len(fs))) if len(fs) > 1 else 0
+        train += fs[:len(fs) - n_val]
+        val += fs[len(fs) - n_val:]
+    return train, val
+
+
+def rotate_about_vertical(batch: dict, rng: np.random.Generator) -> dict:
+    """Random yaw about the box centre's vertical line, applied to points, normals and directions."""
+    out = dict(batch)
+    for b in range(len(batch["xyz"])):
+        a = rng.uniform(0, 2 * np.pi)
+        R = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]], dtype=torch.float32)
+        c = torch.tensor([0.5, 0.5, 0.0])
+        out["xyz"][b] = (batch["xyz"][b] - c) @ R.T + c
+        out["normals"][b] = batch["normals"][b] @ R.T
+        out["dirs"][b] = batch["dirs"][b] @ R.T
+    return out
+
+
+def to_batch(states: States, idx: np.ndarray) -> dict:
+    return {"xyz": torch.from_numpy(states.xyz[idx].astype(np.float32)),
+            "normals": torch.from_numpy(states.normals[idx].astype(np.float32)),
+            "dirs": torch.from_numpy(states.dirs[idx].astype(np.float32)),
+            "scores": torch.from_numpy(states.scores[idx].astype(np.float32))}
+
+
+def guide_directions(best: torch.Tensor, n: int, spread_deg: float, gen: torch.Generator) -> torch.Tensor:
+    """(..., 3) unit directions -> (..., n, 3) uniformly in a cone of ``spread_deg`` around each."""
+    helper = torch.where(best[..., :1].abs() < 0.9, torch.tensor([1.0, 0, 0]), torch.tensor([0, 1.0, 0]))
+    e1 = torch.nn.functional.normalize(torch.cross(best, helper.expand_as(best), dim=-1), dim=-1)
+    e2 = torch.cross(best, e1, dim=-1)
+    shape = best.shape[:-1] + (n,)
+    c = 1 - torch.rand(shape, generator=gen) * (1 - math.cos(math.radians(spread_deg)))
+    phi = torch.rand(shape, generator=gen) * 2 * math.pi
+    s = torch.sqrt(1 - c**2)
+    return c[..., None] * best[..., None, :] + s[..., None] * (phi.cos()[..., None] * e1[..., None, :] + phi.sin()[..., None] * e2[..., None, :])
+
+
+def losses(net: InteractionNet, batch: dict, joint: bool, gen: torch.Generator) -> dict[str, torch.Tensor]:
+    feats = net.features(batch["xyz"], batch["normals"])
+    out = {"critic": torch.nn.functional.mse_loss(net.score(feats, batch["dirs"]), batch["scores"])}
+    if not joint:
+        return out
+    best_score, best_k = batch["scores"].max(-1)
+    best_dir = torch.gather(batch["dirs"], 2, best_k[..., None, None].expand(-1, -1, 1, 3)).squeeze(2)
+    works = best_score > 0
+    cos = (net.propose(feats) * best_dir).sum(-1)
+    out["proposal"] = (1 - cos)[works].mean() if works.any() else cos.sum() * 0
+    sel = torch.randint(0, feats.shape[1], (feats.shape[0], GUIDE_POINTS), generator=gen)
+    f_sel = torch.gather(feats, 1, sel[..., None].expand(-1, -1, feats.shape[-1]))
+    with torch.no_grad():  # the critic guides; it is not trained by this term
+        d_sel = torch.gather(best_dir, 1, sel[..., None].expand(-1, -1, 3))
+        target = net.score(f_sel.detach(), guide_directions(d_sel, N_GUIDE_DIRS, PROPOSAL_SPREAD_DEG, gen)).mean(-1)
+    out["interactability"] = torch.nn.functional.mse_loss(net.interactable(f_sel), target)
+    return out
+
+
+def total(parts: dict[str, torch.Tensor]) -> torch.Tensor:
+    w = dict(zip(("critic", "proposal", "interactability"), LOSS_WEIGHTS))
+    return sum(w[k] * v for k, v in parts.items())
+
+
+@torch.no_grad()
+def evaluate(net: InteractionNet, states: States) -> dict[str, float]:
+    """Validation figures: critic MSE, proposal error, and the two decisions the loop makes with I:
+    the top point is a good action (rule score above 0.5), and termination fires exactly on
+    clouds with no unmasked movable part."""
+    net.eval()
+    mse, cos_err, top_good, term_ok, n_live = [], [], 0, 0, 0
+    for i in range(len(states)):
+        b = to_batch(states, np.array([i]))
+        f = net.features(b["xyz"], b["normals"])
+        mse.append(torch.nn.functional.mse_loss(net.score(f, b["dirs"]), b["scores"]).item())
+        best_score, best_k = b["scores"][0].max(-1)
+        best_dir = b["dirs"][0][torch.arange(len(best_k)), best_k]
+        works = best_score > 0
+        if works.any():
+            cos_err.append((1 - (net.propose(f)[0] * best_dir).sum(-1))[works].mean().item())
+        I = net.interactable(f)[0]
+        live = bool((best_score > PAPER.T_a).sum() >= PAPER.T_c)
+        stops = bool((I > PAPER.T_a).sum() < PAPER.T_c)
+        term_ok += stops != live
+        if live:
+            n_live += 1
+            top_good += best_score[I.argmax()].item() > 0.5
+    net.train()
+    return {"critic_mse": float(np.mean(mse)), "proposal_1_minus_cos": float(np.mean(cos_err)) if cos_err else float("nan"),
+            "top_point_good": top_good / max(n_live, 1), "termination_correct": term_ok / len(states)}
+
+
+def train(config: TrainConfig, quiet: bool = False) -> dict:
+    torch.manual_seed(config.seed)
+    torch.set_num_threads(config.threads)
+    rng = np.random.default_rng(config.seed)
+    gen = torch.Generator().manual_seed(config.seed)
+    train_files, val_files = split_files(Path(config.data), config.val_share)
+    tr, va = load_states(train_files), load_states(val_files) if val_files else None
+    say = (lambda *_: None) if quiet else (lambda m: print(f"[train] {m}", file=sys.stderr, flush=True))
+    say(f"{len(tr)} training states from {len(train_files)} objects, {len(va) if va else 0} validation states")
+    net = InteractionNet(InteractionNetConfig())
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    out = Path(config.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    log_path = out.with_suffix(".csv")
+    t0 = time.perf_counter()
+    history = []
+    with open(log_path, "w", newline="") as fh:
+        log = csv.writer(fh)
+        log.writerow(["phase", "epoch", "step", "critic", "proposal", "interactability", "total", "wall_s"])
+        step = 0
+        phases = [("critic", config.epochs_critic), ("joint", config.epochs_joint)]
+        for phase, epochs in phases:
+            for epoch in range(epochs):
+                order = rng.permutation(len(tr))
+                bar = tqdm(range(0, len(order), config.batch), desc=f"{phase} {epoch + 1}/{epochs}", unit="batch",
+                           file=sys.stderr, disable=quiet)
+                for s in bar:
+                    batch = rotate_about_vertical(to_batch(tr, order[s:s + config.batch]), rng)
+                    parts = losses(net, batch, phase == "joint", gen)
+                    loss = total(parts)
+                    opt.zero_grad()
+                    loss.backward()
+                    opt.step()
+                    step += 1
+                    vals = {k: v.item() for k, v in parts.items()}
+                    log.writerow([phase, epoch, step, *(f"{vals.get(k, float('nan')):.5f}" for k in ("critic", "proposal", "interactability")),
+                                  f"{loss.item():.5f}", f"{time.perf_counter() - t0:.1f}"])
+                    bar.set_postfix({k: f"{v:.4f}" for k, v in vals.items()})
+                fh.flush()
+                if va is not None:
+                    m = evaluate(net, va)
+                    history.append({"phase": phase, "epoch": epoch, **m})
+                    say(f"{phase} epoch {epoch + 1}: " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))
+    wall = time.perf_counter() - t0
+    metrics = history[-1] if history else {}
+    metrics = {k: v for k, v in metrics.items() if k not in ("phase", "epoch")}
+    card = {
+        "name": "Interaction network (interactability map, pull proposals, critic)",
+        "summary": "PointNeXt-style backbone (plain PyTorch, CPU) with the paper's three decoders, trained on rule labels "
+                   "(the paper's physics rule, zeroed where the suction cup cannot seal) of scans of the project's generated objects.",
+        "facts": {"data": f"{len(train_files)} training objects ({len(tr)} states: rest and parts masked out), "
+                          f"{len(val_files)} held-out training-split objects for validation; `drake-recon data interaction`",
+                  "command": f"drake-recon train interaction --data {config.data} --out {config.out} --epochs-critic "
+                             f"{config.epochs_critic} --epochs-joint {config.epochs_joint}",
+                  "training_time": f"{wall / 60:.1f} min on {platform.processor() or platform.machine()} "
+                                   f"({torch.get_num_threads()} threads, CPU)",
+                  "parameters": sum(p.numel() for p in net.parameters()),
+                  "loss_weights": "critic 1, proposal 1, interactability 50",
+                  "log": str(log_path)},
+        "metrics": metrics,
+        "config": {"train": dc.asdict(config), "net": dc.asdict(net.config)},
+        "history": history,
+    }
+    net.save(out, card)
+    out.with_suffix(".md").write_text(model_card_markdown(card))
+    say(f"saved {out} ({out.stat().st_size / 1e6:.1f} MB) and its model card {out.with_suffix('.md')} after {wall / 60:.1f} min")
+    return card
