@@ -7,6 +7,7 @@ import sys
 import time
 from pathlib import Path
 
+from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 
 
@@ -68,9 +69,8 @@ def cmd_scan(args) -> None:
 def cmd_interact(args) -> None:
     from drake_recon.interact_job import interact
 
-    if not args.oracle:
-        raise InputError("interact needs --oracle for now: the learned action selection comes with the interaction issue")
-    interact(_source(args), Path(args.out), seed=args.noise_seed, replay=not args.no_replay, quiet=args.quiet, cup=args.cup)
+    interact(_source(args), Path(args.out), seed=args.noise_seed, replay=not args.no_replay, quiet=args.quiet, cup=args.cup,
+             oracle=args.oracle, model=Path(args.model))
 
 
 def cmd_bench(args) -> None:
@@ -121,6 +121,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("interact", help="open every movable part with the Fetch and fit its joint")
     _object_args(p)
     p.add_argument("--oracle", action="store_true", help="choose the actions from ground truth (said in the output)")
+    p.add_argument("--model", default=str(MODELS_DIR / "interaction.pt"), help="interaction network weights (without --oracle)")
     p.add_argument("--noise-seed", type=int, default=0, help="seed of the depth noise and the localisation error")
     p.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay (replay.html)")
     p.add_argument("--cup", choices=("force", "constraint"), default="force",
@@ -148,7 +149,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train a network on its data; weights, loss log and model card go to models/")
     p.add_argument("kind", choices=("interaction",))
     p.add_argument("--data", default="data/interaction")
-    p.add_argument("--out", default="models/interaction.pt")
+    p.add_argument("--out", default=str(MODELS_DIR / "interaction.pt"))
     p.add_argument("--epochs-critic", type=int, default=8, help="phase 1: the critic alone")
     p.add_argument("--epochs-joint", type=int, default=12, help="phase 2: all decoders under the critic's guidance")
     p.add_argument("--batch", type=int, default=8)

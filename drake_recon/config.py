@@ -7,6 +7,10 @@ through ``pydrake.common.yaml.yaml_load_typed``.
 
 
 import dataclasses as dc
+from pathlib import Path
+
+# Shipped weights live in the repository's models/ (the package is installed editable).
+MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
 
 
 @dc.dataclass(frozen=True)

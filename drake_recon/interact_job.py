@@ -1,9 +1,12 @@
-"""`drake-recon interact --oracle`: open every movable part with the Fetch, fit each joint.
+"""`drake-recon interact`: open the object's parts with the Fetch and fit each joint.
 
-The oracle reads ground truth for one thing only: which point to pull and in which
-direction (the best rule-based score of DESIGN.md section 6 on the part's scanned
-points). Everything else (placement, reach, pull, stop, fit, restore) is the robot's own
-work; ground truth comes back only to evaluate.
+Two action sources. The interaction network (default) picks the point and direction from
+the scan alone and the loop runs until the paper's termination rule fires. ``--oracle``
+reads ground truth for one thing only: which point to pull on each part and in which
+direction (the best rule-based score of DESIGN.md section 6). Everything else (placement,
+reach, pull, stop, fit, restore) is the robot's own work; ground truth comes back only to
+evaluate, and, in network mode until the segmentation network exists, to mask an opened
+part's points out of the cloud (said in the output).
 """
 
 from __future__ import annotations
@@ -16,20 +19,35 @@ from pathlib import Path
 
 import numpy as np
 
-from drake_recon.config import PAPER
+from drake_recon.config import MODELS_DIR, PAPER
+from drake_recon.pictures import interactability_picture
 from drake_recon.objects.ground_truth import GroundTruth, PartTruth
 from drake_recon.objects.source import ObjectSource
 from drake_recon.world import Scenario, World, build_world
+from perception.action_selection import SelectionConfig, best_candidate, should_stop
+from perception.interaction_data import scan_frame
+from perception.interaction_net import InteractionNet
 from perception.interaction_rules import rule_labels, sealable
+from perception.sampling import farthest_point_indices
 from perception.scanning import Scan, Scanner
+from perception.systems import InteractionSystem, point_cloud
 from planning.executive import Executive, PullConfig
-from planning.motion_fit import axis_errors, fit_motion
+from planning.motion_fit import FittedMotion, axis_errors, fit_motion
 from planning.scene import PlanningScene
 
-MAX_ATTEMPTS = 3  # actions per part before it is reported as failed
+MAX_ATTEMPTS = 3  # oracle: actions per part before it is reported as failed
+DEFAULT_MODEL = MODELS_DIR / "interaction.pt"
 MIN_OPENED = 0.1  # evaluation: share of the joint range a successful pull opens at least
 MIN_TRAVEL = 0.05  # m; the robot retries elsewhere when its cup moved less than this
 TRIM_START, TRIM_END = 3, 5  # ticks of the recorded pull left out of the fit
+
+
+@dc.dataclass
+class LoopConfig:
+    """The network-driven loop: selection thresholds and a cap that ends a run going nowhere."""
+
+    selection: SelectionConfig = dc.field(default_factory=SelectionConfig)
+    max_actions: int = 15
 
 
 @dc.dataclass
@@ -60,12 +78,18 @@ def _drop_near(actions: list[Action], failed: Action) -> list[Action]:
 
 
 def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | None = None, replay: bool = True,
-             quiet: bool = False, cup: str = "force") -> dict:
+             quiet: bool = False, cup: str = "force", oracle: bool = False, model: Path = DEFAULT_MODEL,
+             loop: LoopConfig | None = None) -> dict:
     say = (lambda *_: None) if quiet else (lambda m: print(f"[interact] {m}", file=sys.stderr, flush=True))
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
+    net = None if oracle else InteractionNet.load(model)  # fail before the minutes of set-up
     object_dir, gt = source.materialise(out / "object")
-    say(f"ORACLE MODE: actions are chosen from ground truth (part labels and joints); {source.describe()}")
+    if oracle:
+        say(f"ORACLE MODE: actions are chosen from ground truth (part labels and joints); {source.describe()}")
+    else:
+        say(f"actions from the interaction network ({model.name}); opened parts are masked by GROUND-TRUTH part labels "
+            f"until the segmentation network lands; {source.describe()}")
     rng = np.random.default_rng(seed)
 
     # Ground-truth interior flags need the visibility dome, which only a free camera can fly.
@@ -93,6 +117,118 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
     lo, hi = c0.points.min(0), c0.points.max(0)
     exe.scale_norm = 1.0 / float(np.max(hi - lo))  # the robot's own normalisation, from its scan
 
+    if oracle:
+        results, extra = _oracle_parts(exe, world, gt, c0, rng, say), {}
+    else:
+        results, extra = _network_loop(exe, world, gt, c0, InteractionSystem(net), loop or LoopConfig(), rng, out, say)
+    if visualizer is not None:
+        visualizer.StopRecording()
+        visualizer.PublishRecording()
+        (out / "replay.html").write_text(meshcat.StaticHtml())
+
+    done = [r for r in results if not r.get("skipped")]
+    ok = [r for r in done if r["success"]]
+    fitted = [r for r in done if "errors" in r]
+    report = {
+        "oracle": oracle,
+        "actions_from": "ground truth (ORACLE)" if oracle else f"interaction network {model}",
+        "cup_model": cup,
+        "note": "ORACLE: action points and directions were chosen from ground truth" if oracle else
+                "opened parts were masked out of the cloud by ground-truth part labels (segmentation comes with issue 5)",
+        "object": source.describe(),
+        "n_parts": len(results),
+        "success_rate": len(ok) / len(done) if done else 0.0,
+        **extra,
+        "E_mo_dir": _mean([r["errors"]["E_mo_dir"] for r in fitted]),
+        "E_mo_pos": _mean([r["errors"]["E_mo_pos"] for r in fitted if "E_mo_pos" in r["errors"]]),
+        "opened_fraction": _mean([r["opened_fraction"] for r in done]),
+        "wall_s_per_part": _mean([r["timing"]["total_s"] for r in done if "timing" in r]),
+        "wall_s": time.perf_counter() - t_start,
+        "scan_c0_s": scan_s,
+        "localisation_sigma": {"xy_m": scenario.robot.localisation_sigma_xy, "yaw_deg": scenario.robot.localisation_sigma_yaw_deg},
+        "parts": results,
+    }
+    (out / "interact.json").write_text(json.dumps(report, indent=1, default=_jsonable) + "\n")
+    summary = f"success {len(ok)}/{len(done)}"
+    if not oracle:
+        summary += f", A_action {report['A_action']:.2f} ({report['n_actions']} actions), stop: {report['stop_reason']}"
+    say(f"{summary}, E_mo_dir {report['E_mo_dir']:.4f}, E_mo_pos {report['E_mo_pos']:.4f} (x1e2) -> {out / 'interact.json'}")
+    return report
+
+
+@dc.dataclass
+class Outcome:
+    """One executed action: what the report says about it, and the fitted motion when the cup moved."""
+
+    entry: dict
+    fit: FittedMotion | None = None
+    q_open: dict | None = None  # joint positions at the end of the pull (evaluation only)
+    q_after: dict | None = None  # ... after the restore (evaluation only)
+    timing: dict = dc.field(default_factory=dict)
+
+
+def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: str) -> Outcome:
+    """Reach, seal, pull, and, when the cup travelled, fit the motion and push the part back."""
+    entry = {"point": action.point.tolist(), "direction": action.direction.tolist(), "score": action.score}
+    o = Outcome(entry)
+    ta = time.perf_counter()
+    path_check = [action.point + action.direction * length for length in exe.config.check_lengths]
+    if not exe.reach_action(action.point, action.direction, path_check, c0):
+        entry["result"] = "unreachable: no base pose reaches the approach and the pull"
+        say(f"  {label}: {entry['result']}")
+        return o
+    body = exe.approach_and_seal(action.point, action.direction)
+    o.timing["approach_s"] = time.perf_counter() - ta
+    if body is None:
+        entry["result"] = "no seal: the cup found no surface within 1 cm"
+        exe.release_and_retreat()
+        say(f"  {label}: {entry['result']}")
+        return o
+    entry["attached_to"] = body
+    tp = time.perf_counter()
+    rec = exe.pull(action.direction)
+    o.timing["pull_s"] = time.perf_counter() - tp
+    o.q_open = world.joint_positions(exe.context)
+    # The robot judges the pull by its own cup path, never by the simulator's joint.
+    travelled = float(np.sum(np.linalg.norm(np.diff(np.asarray(rec.cup_path), axis=0), axis=1))) if len(rec.cup_path) > 1 else 0.0
+    entry.update({"result": rec.reason, "max_force_N": rec.max_force, "pull_sim_s": rec.sim_s, "rescans": rec.n_rescans,
+                  "cup_travel_m": travelled})
+    say(f"  {label}: {rec.reason}; the cup travelled {travelled:.2f} m, peak force {rec.max_force:.0f} N")
+    if travelled < MIN_TRAVEL:
+        if world.suction.is_attached(exe.context):
+            exe.release_and_retreat()
+        return o
+    # The first ticks carry the seal's settling, the last ones a torn-off cup: fit what is between.
+    path = np.asarray(rec.cup_path)[TRIM_START:len(rec.cup_path) - (TRIM_END if "lost" in rec.reason else 0)]
+    o.fit = fit_motion(path, exe.scale_norm)
+    tr = time.perf_counter()
+    if not world.suction.is_attached(exe.context):  # the cup let go at the end: seal again where it left
+        _, axis = exe.cup()
+        exe.approach_and_seal(np.asarray(rec.cup_path[-1]) + 0.005 * axis, -axis)
+    if world.suction.is_attached(exe.context):
+        exe.push_back(np.asarray(rec.cup_path))
+    exe.release_and_retreat()
+    o.timing["restore_s"] = time.perf_counter() - tr
+    o.q_after = world.joint_positions(exe.context)
+    return o
+
+
+def _fitted_part(gt: GroundTruth, part: PartTruth, actions: list[dict], o: Outcome, t0: float) -> dict:
+    """A part the robot moved and fitted, with its figures against ground truth."""
+    j = part.joint
+    joint_range = j.upper - j.lower
+    opened = (o.q_open[part.name] - j.lower) / joint_range
+    errors = axis_errors(o.fit.origin, o.fit.direction, j.origin_world, j.direction_world, j.type == "revolute", gt.scale_norm)
+    return {"part": part.name, "kind": part.kind, "success": bool(opened >= MIN_OPENED), "actions": actions,
+            "fitted": o.fit.to_dict(), "type_correct": o.fit.type == j.type,
+            "ground_truth": {"type": j.type, "origin": j.origin_world, "direction": j.direction_world, "range": joint_range},
+            "errors": errors, "opened": o.q_open[part.name] - j.lower, "opened_fraction": opened,
+            "range_error": abs(o.fit.range - (o.q_open[part.name] - j.lower)),  # rad or m, as the joint
+            "restored": bool(abs(o.q_after[part.name] - j.lower) < 0.03 * joint_range + 1e-3), "closed_at": o.q_after[part.name],
+            "timing": {**o.timing, "total_s": time.perf_counter() - t0}}
+
+
+def _oracle_parts(exe: Executive, world: World, gt: GroundTruth, c0: Scan, rng, say) -> list[dict]:
     results = []
     for k, part in enumerate(gt.parts):
         if part.joint is None:
@@ -103,108 +239,94 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
             say(f"{part.name}: skipped (behind {part.behind})")
             continue
         say(f"{part.name} ({part.kind}, {part.joint.type})")
-        results.append(_interact_part(exe, world, gt, part, k, c0, rng, say))
-    if visualizer is not None:
-        visualizer.StopRecording()
-        visualizer.PublishRecording()
-        (out / "replay.html").write_text(meshcat.StaticHtml())
-
-    done = [r for r in results if not r.get("skipped")]
-    ok = [r for r in done if r["success"]]
-    fitted = [r for r in done if "errors" in r]
-    report = {
-        "oracle": True,
-        "cup_model": cup,
-        "note": "ORACLE: action points and directions were chosen from ground truth",
-        "object": source.describe(),
-        "n_parts": len(results),
-        "success_rate": len(ok) / len(done) if done else 0.0,
-        "E_mo_dir": _mean([r["errors"]["E_mo_dir"] for r in fitted]),
-        "E_mo_pos": _mean([r["errors"]["E_mo_pos"] for r in fitted if "E_mo_pos" in r["errors"]]),
-        "opened_fraction": _mean([r["opened_fraction"] for r in done]),
-        "wall_s_per_part": _mean([r["timing"]["total_s"] for r in done]),
-        "wall_s": time.perf_counter() - t_start,
-        "scan_c0_s": scan_s,
-        "localisation_sigma": {"xy_m": scenario.robot.localisation_sigma_xy, "yaw_deg": scenario.robot.localisation_sigma_yaw_deg},
-        "parts": results,
-    }
-    (out / "interact.json").write_text(json.dumps(report, indent=1, default=_jsonable) + "\n")
-    say(f"success {len(ok)}/{len(done)}, E_mo_dir {report['E_mo_dir']:.4f}, E_mo_pos {report['E_mo_pos']:.4f} (x1e2), "
-        f"{report['wall_s_per_part']:.1f} s per part -> {out / 'interact.json'}")
-    return report
+        t0 = time.perf_counter()
+        candidates = oracle_actions(c0, gt, k, rng)
+        attempts = []
+        result = None
+        for attempt in range(MAX_ATTEMPTS):
+            if not candidates:
+                break
+            o = execute(exe, world, candidates[0], c0, say, f"attempt {attempt + 1}")
+            attempts.append(o.entry)
+            if o.fit is not None:
+                result = _fitted_part(gt, part, attempts, o, t0)
+                break
+            candidates = _drop_near(candidates, candidates[0])
+        if result is None:
+            j = part.joint
+            result = {"part": part.name, "kind": part.kind, "success": False, "actions": attempts,
+                      "opened_fraction": (world.joint_positions(exe.context)[part.name] - j.lower) / (j.upper - j.lower),
+                      "reason": attempts[-1]["result"] if attempts else "no candidate action",
+                      "timing": {"total_s": time.perf_counter() - t0}}
+        results.append(result)
+    return results
 
 
-def _interact_part(exe: Executive, world: World, gt: GroundTruth, part: PartTruth, k: int, c0: Scan, rng, say) -> dict:
+def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, system: "InteractionSystem", config: LoopConfig,
+                  rng, out: Path, say) -> tuple[list[dict], dict]:
+    """Select, pull, mask, until Count(I > T_a) < T_c (the paper's loop without segmentation and meshing)."""
+    T_NS = scan_frame(c0.points)  # C0's own frame, kept for the whole run as the loop masks parts out
+    sys_context = system.CreateDefaultContext()
+    masked = np.zeros(len(c0.points), bool)
+    failed: list[np.ndarray] = []
+    actions: list[dict] = []
+    found: dict[str, dict] = {}
+    moving = {p.name: k for k, p in enumerate(gt.parts) if p.joint is not None}
+    stop = f"action limit ({config.max_actions})"
+    t_infer = []
     t0 = time.perf_counter()
-    timing = {}
-    candidates = oracle_actions(c0, gt, k, rng)
-    attempts = []
-    joint_range = part.joint.upper - part.joint.lower
-    for attempt in range(MAX_ATTEMPTS):
-        if not candidates:
+    while len(actions) < config.max_actions:
+        keep = np.flatnonzero(~masked)
+        idx = keep[farthest_point_indices(c0.points[keep], PAPER.n_points, rng)]
+        pts, nrm = c0.points[idx].astype(float), c0.normals[idx]
+        ti = time.perf_counter()
+        system.get_input_port().FixValue(sys_context, point_cloud(pts @ T_NS[:3, :3].T + T_NS[:3, 3], nrm))
+        I = system.GetOutputPort("interactability").Eval(sys_context)
+        D = system.GetOutputPort("directions").Eval(sys_context)
+        t_infer.append(time.perf_counter() - ti)
+        n_hot = int(np.count_nonzero(I > config.selection.T_a))
+        if should_stop(I, config.selection):
+            stop = f"terminated: Count(I > {config.selection.T_a}) = {n_hot} < {config.selection.T_c}"
             break
-        action = candidates[0]
-        entry = {"point": action.point.tolist(), "direction": action.direction.tolist(), "score": action.score}
-        attempts.append(entry)
-        ta = time.perf_counter()
-        path_check = [action.point + action.direction * length for length in exe.config.check_lengths]
-        if not exe.reach_action(action.point, action.direction, path_check, c0):
-            entry["result"] = "unreachable: no base pose reaches the approach and the pull"
-            candidates = _drop_near(candidates, action)
-            say(f"  attempt {attempt + 1}: {entry['result']}")
+        i = best_candidate(pts, I, failed, config.selection)
+        if i is None:
+            stop = "no candidate left"
+            break
+        action = Action(pts[i], D[i] / np.linalg.norm(D[i]), float(I[i]))
+        if not actions:
+            interactability_picture(pts @ T_NS[:3, :3].T + T_NS[:3, 3], I, pts[i] @ T_NS[:3, :3].T + T_NS[:3, 3], action.direction,
+                                    out / "interactability.png", f"I0 of {gt.category} ({n_hot} points above T_a)")
+        q_before = world.joint_positions(exe.context)
+        o = execute(exe, world, action, c0, say, f"action {len(actions) + 1} (I = {action.score:.2f}, {n_hot} hot points)")
+        actions.append(o.entry)
+        # Evaluation: which part, if any, the pull opened (from the simulator's joints).
+        q_open = o.q_open or q_before
+        share = {n: (q_open[n] - q_before[n]) / (gt.parts[k].joint.upper - gt.parts[k].joint.lower) for n, k in moving.items()}
+        name = max(share, key=share.get) if share else None
+        o.entry["opened_part"] = name if name and share[name] >= MIN_OPENED else None
+        o.entry["opened_fraction"] = share.get(name, 0.0) if name else 0.0
+        if o.fit is None:
+            failed.append(action.point)
             continue
-        body = exe.approach_and_seal(action.point, action.direction)
-        timing["approach_s"] = time.perf_counter() - ta
-        if body is None:
-            entry["result"] = "no seal: the cup found no surface within 1 cm"
-            exe.release_and_retreat()
-            candidates = _drop_near(candidates, action)
-            say(f"  attempt {attempt + 1}: {entry['result']}")
-            continue
-        entry["attached_to"] = body
-        tp = time.perf_counter()
-        rec = exe.pull(action.direction)
-        timing["pull_s"] = time.perf_counter() - tp
-        q_open = world.joint_positions(exe.context)[part.name]  # evaluation only
-        opened = (q_open - part.joint.lower) / joint_range
-        entry.update({"result": rec.reason, "max_force_N": rec.max_force, "pull_sim_s": rec.sim_s, "rescans": rec.n_rescans,
-                      "opened_fraction": opened})
-        say(f"  attempt {attempt + 1}: {rec.reason}; opened {opened:.0%} of the range, peak cup force {rec.max_force:.0f} N")
-        # The robot judges the pull by its own cup path, never by the simulator's joint.
-        travelled = float(np.sum(np.linalg.norm(np.diff(np.asarray(rec.cup_path), axis=0), axis=1))) if len(rec.cup_path) > 1 else 0.0
-        entry["cup_travel_m"] = travelled
-        if travelled < MIN_TRAVEL:
-            if world.suction.is_attached(exe.context):
-                exe.release_and_retreat()
-            candidates = _drop_near(candidates, action)
-            continue
-        # The first ticks carry the seal's settling, the last ones a torn-off cup: fit what is between.
-        path = np.asarray(rec.cup_path)[TRIM_START:len(rec.cup_path) - (TRIM_END if "lost" in rec.reason else 0)]
-        fit = fit_motion(path, exe.scale_norm)
-        tr = time.perf_counter()
-        if not world.suction.is_attached(exe.context):  # the cup let go at the end: seal again where it left
-            _, axis = exe.cup()
-            exe.approach_and_seal(np.asarray(rec.cup_path[-1]) + 0.005 * axis, -axis)
-        if world.suction.is_attached(exe.context):
-            exe.push_back(np.asarray(rec.cup_path))
-        exe.release_and_retreat()
-        timing["restore_s"] = time.perf_counter() - tr
-        q_after = world.joint_positions(exe.context)[part.name]
-        errors = axis_errors(fit.origin, fit.direction, part.joint.origin_world, part.joint.direction_world,
-                             part.joint.type == "revolute", gt.scale_norm)
-        timing["total_s"] = time.perf_counter() - t0
-        return {"part": part.name, "kind": part.kind, "success": bool(opened >= MIN_OPENED), "actions": attempts,
-                "fitted": fit.to_dict(), "type_correct": fit.type == part.joint.type,
-                "ground_truth": {"type": part.joint.type, "origin": part.joint.origin_world, "direction": part.joint.direction_world,
-                                 "range": joint_range},
-                "errors": errors, "opened": q_open - part.joint.lower, "opened_fraction": opened,
-                "range_error": abs(fit.range - (q_open - part.joint.lower)),  # rad or m, as the joint
-                "restored": bool(abs(q_after - part.joint.lower) < 0.03 * joint_range + 1e-3), "closed_at": q_after,
-                "timing": timing}
-    timing["total_s"] = time.perf_counter() - t0
-    opened = (world.joint_positions(exe.context)[part.name] - part.joint.lower) / joint_range
-    return {"part": part.name, "kind": part.kind, "success": False, "actions": attempts, "opened_fraction": opened,
-            "reason": attempts[-1]["result"] if attempts else "no candidate action", "timing": timing}
+        if name and share[name] > 0.01:
+            masked |= c0.part_ids == moving[name]  # GROUND-TRUTH mask until segmentation lands (issue 5)
+            if o.entry["opened_part"] and name not in found:
+                found[name] = _fitted_part(gt, gt.parts[moving[name]], [o.entry], o, t0)
+                say(f"  found {name} ({len(found)} parts so far)")
+        else:
+            failed.append(action.point)  # the cup travelled but nothing opened: it slid
+        t0 = time.perf_counter()
+    say(f"loop ended: {stop}")
+    results = [found.get(n) or {"part": n, "kind": gt.parts[k].kind, "success": False, "found": False, "opened_fraction": 0.0,
+                                "skipped": bool(gt.parts[k].behind), "reason": "not found by the loop"}
+               for n, k in moving.items()]
+    last_found = max((i for i, a in enumerate(actions) if a.get("opened_part")), default=-1)
+    n_true = sum(1 for r in results if not r.get("skipped"))
+    extra = {"A_action": len(found) / len(actions) if actions else 0.0, "n_actions": len(actions), "n_parts_true": n_true,
+             "n_parts_found": len(found), "stop_reason": stop,
+             "termination_exact": bool(len(found) == n_true and stop.startswith("terminated") and last_found == len(actions) - 1),
+             "infer_s": _mean(t_infer), "actions": actions}
+    return results, extra
 
 
 def _mean(xs) -> float:

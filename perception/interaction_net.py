@@ -62,8 +62,8 @@ class InteractionNet(nn.Module):
         """One cloud (N, 3) in the normalised frame with normals -> I (N,) and directions (N, 3)."""
         check_cloud(points_norm, normals)
         self.eval()
-        xyz = torch.as_tensor(points_norm, dtype=torch.float32)[None]
-        nrm = torch.as_tensor(normals, dtype=torch.float32)[None]
+        xyz = torch.tensor(np.asarray(points_norm, np.float32))[None]
+        nrm = torch.tensor(np.asarray(normals, np.float32))[None]
         f = self.features(xyz, nrm)
         return self.interactable(f)[0].numpy(), self.propose(f)[0].numpy()
 

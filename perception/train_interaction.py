@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from drake_recon.config import PAPER
+from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
 from perception.interaction_net import InteractionNet, InteractionNetConfig, model_card_markdown
 
@@ -34,7 +34,7 @@ GUIDE_POINTS = 512  # points per cloud that carry the interactability loss (the 
 @dc.dataclass
 class TrainConfig:
     data: str = "data/interaction"
-    out: str = "models/interaction.pt"
+    out: str = str(MODELS_DIR / "interaction.pt")
     epochs_critic: int = 8
     epochs_joint: int = 12
     batch: int = 8

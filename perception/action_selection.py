@@ -1,0 +1,33 @@
+"""Action selection and termination from the interactability map (the paper's steps 3 and 10).
+
+Highest I first; a failed pull drops every candidate within r of its point; a reconstructed
+part's points are masked out before the map is computed again; the loop stops when
+Count(I > T_a) < T_c. All three figures are configuration (the paper's by default).
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+
+import numpy as np
+
+from drake_recon.config import PAPER
+
+
+@dc.dataclass
+class SelectionConfig:
+    T_a: float = PAPER.T_a
+    T_c: int = PAPER.T_c
+    r: float = PAPER.r  # m
+
+
+def should_stop(I: np.ndarray, config: SelectionConfig) -> bool:
+    return int(np.count_nonzero(I > config.T_a)) < config.T_c
+
+
+def best_candidate(points: np.ndarray, I: np.ndarray, failed: list[np.ndarray], config: SelectionConfig) -> int | None:
+    """Index of the highest-I point farther than r from every failed pull, or None when none is left."""
+    ok = I > 0
+    for p in failed:
+        ok &= np.linalg.norm(points - p, axis=1) > config.r
+    return int(np.flatnonzero(ok)[np.argmax(I[ok])]) if ok.any() else None

@@ -1,0 +1,133 @@
+import numpy as np
+import pytest
+import torch
+
+from drake_recon.cli import main
+from drake_recon.config import MODELS_DIR
+from drake_recon.errors import InputError
+from perception.action_selection import SelectionConfig, best_candidate, should_stop
+from perception.backbone import BackboneConfig, PointBackbone, ball_query
+from perception.interaction_data import InteractionDataConfig, object_states
+from perception.interaction_net import InteractionNet
+from perception.interaction_rules import cone_directions, raw_scores
+from perception.systems import InteractionSystem, point_cloud
+from perception.train_interaction import TrainConfig, guide_directions, train
+
+
+def test_cone_directions_stay_in_the_cone_per_point():
+    rng = np.random.default_rng(0)
+    normals = np.array([[1.0, 0, 0], [0, 0, 1.0]])
+    d = cone_directions(normals, 50, rng)
+    assert d.shape == (2, 50, 3)
+    assert np.allclose(np.linalg.norm(d, axis=-1), 1)
+    cos = np.einsum("nkc,nc->nk", d, normals)
+    assert cos.min() >= np.cos(np.deg2rad(22.5)) - 1e-9 and np.allclose(d[:, 0], normals)
+
+
+def test_revolute_rule_prefers_the_far_edge_and_the_tangent():
+    pts = np.array([[0.0, 0.1, 0], [0.0, 0.5, 0]])  # hinge along z through the origin
+    dirs = np.array([[-1.0, 0, 0], [0, 1.0, 0]])  # tangent (z x y: the opening sense) vs radial
+    s = raw_scores(pts, dirs, "revolute", [0, 0, 0], [0, 0, 1])
+    assert s[1, 0] > s[0, 0] > 0  # farther from the axis scores higher
+    assert s[1, 1] < 0 < s[1, 0]  # pulling along the radius does not turn the door
+
+
+@pytest.fixture(scope="module")
+def states():
+    return object_states("storage", 1, InteractionDataConfig(masked_states=1))
+
+
+def test_labels_are_zero_on_the_static_body_and_when_masked(states):
+    rest = states["scores"][0].astype(float)
+    ids = states["part_ids"][0]
+    assert rest[ids == 0].max() == 0.0
+    assert (rest.max(1)[ids > 0] > 0.8).sum() >= 30  # the door alone keeps the loop going
+    assert 0 < (rest.max(1)[ids > 0] > 0).mean() < 1  # the handle and the edges score 0: the cup cannot seal there
+    masked = states["scores"][1].astype(float)
+    assert masked.max() == 0.0 and not np.isin(states["part_ids"][1], [1]).any()  # a one-door cabinet, door masked
+    assert states["xyz"].min() > -0.05 and states["xyz"].max() < 1.05
+
+
+def test_backbone_gives_every_point_a_feature_and_ball_query_respects_the_radius():
+    torch.manual_seed(0)
+    net = PointBackbone(BackboneConfig())
+    xyz = torch.rand(2, 1024, 3)
+    f = net(xyz, torch.cat([xyz, xyz], -1))
+    assert f.shape == (2, 1024, 64) and torch.isfinite(f).all()
+    idx = ball_query(xyz[:, :10], xyz, 0.05, 16)
+    d = (torch.gather(xyz, 1, idx.reshape(2, -1, 1).expand(-1, -1, 3)).reshape(2, 10, 16, 3) - xyz[:, :10, None]).norm(dim=-1)
+    assert (d <= 0.05 + 1e-6).all()
+
+
+def test_guide_directions_lie_within_the_spread():
+    gen = torch.Generator().manual_seed(0)
+    best = torch.nn.functional.normalize(torch.randn(5, 3), dim=-1)
+    d = guide_directions(best, 100, 10.0, gen)
+    cos = (d * best[:, None]).sum(-1)
+    assert d.shape == (5, 100, 3) and cos.min() > np.cos(np.deg2rad(10.0)) - 1e-5
+
+
+def test_selection_drops_near_failures_and_terminates():
+    pts = np.array([[0.0, 0, 0], [0.03, 0, 0], [0.2, 0, 0]])
+    I = np.array([0.9, 0.85, 0.5])
+    cfg = SelectionConfig()
+    assert best_candidate(pts, I, [], cfg) == 0
+    assert best_candidate(pts, I, [pts[0]], cfg) == 2  # the second lies within r = 0.05 m of the failure
+    assert best_candidate(pts, I, [pts[0], pts[2]], cfg) is None
+    assert should_stop(np.full(29, 0.9), cfg) and not should_stop(np.full(30, 0.9), cfg)
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory, states):
+    root = tmp_path_factory.mktemp("interaction")
+    for name in ("storage_1", "storage_2"):
+        np.savez_compressed(root / f"{name}.npz", **states)
+    card = train(TrainConfig(data=str(root), out=str(root / "m.pt"), epochs_critic=1, epochs_joint=1, batch=2), quiet=True)
+    return root / "m.pt", card
+
+
+def test_training_writes_weights_log_and_card(tiny_model):
+    path, card = tiny_model
+    assert path.is_file() and path.with_suffix(".csv").is_file() and "Validation" in path.with_suffix(".md").read_text()
+    lines = path.with_suffix(".csv").read_text().splitlines()
+    assert lines[0].startswith("phase") and any(l.startswith("joint") for l in lines[1:])
+    assert set(card["metrics"]) == {"critic_mse", "proposal_1_minus_cos", "top_point_good", "termination_correct"}
+
+
+def test_the_leaf_system_maps_a_cloud_to_I_and_directions(tiny_model, states):
+    net = InteractionNet.load(tiny_model[0])
+    system = InteractionSystem(net)
+    context = system.CreateDefaultContext()
+    system.get_input_port().FixValue(context, point_cloud(states["xyz"][0], states["normals"][0]))
+    I = system.GetOutputPort("interactability").Eval(context)
+    D = system.GetOutputPort("directions").Eval(context)
+    assert I.shape == (4096,) and D.shape == (4096, 3)
+    assert ((0 <= I) & (I <= 1)).all() and np.allclose(np.linalg.norm(D, axis=1), 1, atol=1e-5)
+    I2, _ = net.predict(states["xyz"][0], states["normals"][0])
+    assert np.allclose(I, I2)
+
+
+def test_bad_clouds_are_refused(tiny_model, states):
+    net = InteractionNet.load(tiny_model[0])
+    xyz, nrm = states["xyz"][0], states["normals"][0]
+    with pytest.raises(InputError, match="at least"):
+        net.predict(xyz[:10], nrm[:10])
+    bad = xyz.copy()
+    bad[3] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        net.predict(bad, nrm)
+    with pytest.raises(InputError, match="normalised frame"):
+        net.predict(xyz * 3.0, nrm)  # metres, not the unit box
+
+
+def test_missing_data_and_weights_are_one_line_errors(tmp_path, capsys):
+    assert main(["train", "interaction", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "m.pt")]) == 2
+    assert "drake-recon data interaction" in capsys.readouterr().err
+    with pytest.raises(InputError, match="train interaction"):
+        InteractionNet.load(tmp_path / "absent.pt")
+
+
+def test_shipped_weights_load_with_their_card():
+    net = InteractionNet.load(MODELS_DIR / "interaction.pt")
+    assert net.card["metrics"]["termination_correct"] > 0.8
+    assert (MODELS_DIR / "interaction.md").is_file()
