@@ -83,7 +83,8 @@ def cmd_data(args) -> None:
     from perception.interaction_data import InteractionDataConfig, build_dataset
 
     files = build_dataset(Path(args.out), InteractionDataConfig(split=args.split, per_category=args.per_category,
-                                                               masked_states=args.masked_states, workers=args.workers))
+                                                               masked_states=args.masked_states, where2act_pulls=args.where2act_pulls,
+                                                               workers=args.workers))
     print(f"{len(files)} objects in {args.out}")
 
 
@@ -91,7 +92,7 @@ def cmd_train(args) -> None:
     from perception.train_interaction import TrainConfig, train
 
     train(TrainConfig(data=args.data, out=args.out, epochs_critic=args.epochs_critic, epochs_joint=args.epochs_joint,
-                      batch=args.batch, seed=args.seed), quiet=args.quiet)
+                      batch=args.batch, labels=args.labels, seed=args.seed), quiet=args.quiet)
 
 
 def cmd_demo(args) -> None:
@@ -142,6 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", choices=("train", "test"), default="train")
     p.add_argument("--per-category", type=int, default=40)
     p.add_argument("--masked-states", type=int, default=2, help="states per object with reconstructed parts masked out")
+    p.add_argument("--where2act-pulls", type=int, default=0, help="per state: pulls executed in Drake for the baseline labels")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", default="data/interaction")
     p.set_defaults(func=cmd_data)
@@ -150,9 +152,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("kind", choices=("interaction",))
     p.add_argument("--data", default="data/interaction")
     p.add_argument("--out", default=str(MODELS_DIR / "interaction.pt"))
-    p.add_argument("--epochs-critic", type=int, default=8, help="phase 1: the critic alone")
-    p.add_argument("--epochs-joint", type=int, default=12, help="phase 2: all decoders under the critic's guidance")
+    p.add_argument("--epochs-critic", type=int, default=6, help="phase 1: the critic alone")
+    p.add_argument("--epochs-joint", type=int, default=10, help="phase 2: all decoders under the critic's guidance")
     p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--labels", choices=("rule", "where2act"), default="rule", help="label source (where2act: the baseline)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)

@@ -6,7 +6,8 @@ the static interior their opening revealed added (C0 <- (C0 minus P0) plus P^2),
 the static body alone, where every label is 0 (what teaches termination). Each state is
 4,096 FPS points in the scan's own normalised frame (its bounding box into the unit box,
 as the robot normalises C0), with the noise model on, and K = 10 rule-scored pull
-directions per point. One ``.npz`` per object, written atomically, so a killed build
+directions per point; optionally Where2Act-style labels too (pulls executed in Drake at
+sampled points of the same states). One ``.npz`` per object, written atomically, so a killed build
 resumes where it stopped; objects run in parallel worker processes.
 """
 
@@ -29,6 +30,7 @@ from drake_recon.world import Scenario, build_world
 from perception.interaction_rules import rule_labels, sealable
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scanner
+from perception.where2act_labels import Where2ActLabeller
 
 
 @dc.dataclass
@@ -38,6 +40,7 @@ class InteractionDataConfig:
     masked_states: int = 2  # states with parts masked out, besides the rest state
     n_dirs: int = 10  # labelled pull directions per point
     n_points: int = PAPER.n_points
+    where2act_pulls: int = 0  # per state: pulls executed in Drake for the Where2Act-style baseline labels
     workers: int = 2
 
 
@@ -47,7 +50,7 @@ def scan_frame(points: np.ndarray) -> np.ndarray:
 
 
 def object_states(category: str, seed: int, config: InteractionDataConfig) -> dict[str, np.ndarray]:
-    """All labelled states of one generated object, stacked."""
+    """All labelled states of one generated object, stacked (deterministic in category and seed)."""
     rng = np.random.default_rng([CATEGORIES.index(category), seed, 7])
     with tempfile.TemporaryDirectory(prefix="interaction_data_") as tmp:
         gt = write_object(generate(category, seed), Path(tmp), split=split_of(seed))
@@ -65,24 +68,35 @@ def object_states(category: str, seed: int, config: InteractionDataConfig) -> di
             ck = scanner.scan(context, rng)
             keep = ck.interior & (ck.part_ids == 0)  # P^2: newly seen static interior
             revealed[k] = (ck.points[keep], ck.normals[keep], ck.part_ids[keep])
-    T_NS = scan_frame(c0.points)
-    joints = {k: (gt.parts[k].joint.type, gt.parts[k].joint.origin_world, gt.parts[k].joint.direction_world) for k in moving}
-    out = {key: [] for key in ("xyz", "normals", "part_ids", "dirs", "scores")}
-    for masked in masks:
-        keep = ~np.isin(c0.part_ids, masked)
-        pts = np.concatenate([c0.points[keep]] + [revealed[k][0] for k in masked])
-        nrm = np.concatenate([c0.normals[keep]] + [revealed[k][1] for k in masked])
-        ids = np.concatenate([c0.part_ids[keep]] + [revealed[k][2] for k in masked])
-        ok = sealable(pts, nrm, ids)
-        idx = farthest_point_indices(pts, config.n_points, rng)
-        live = {k: j for k, j in joints.items() if k not in masked}
-        dirs, scores = rule_labels(pts[idx], nrm[idx], ids[idx], live, ok[idx], rng, config.n_dirs)
-        out["xyz"].append((pts[idx] @ T_NS[:3, :3].T + T_NS[:3, 3]).astype(np.float32))
-        out["normals"].append(nrm[idx].astype(np.float32))
-        out["part_ids"].append(ids[idx].astype(np.int8))
-        out["dirs"].append(dirs.astype(np.float16))
-        out["scores"].append(scores.astype(np.float16))
-    return {k: np.stack(v) for k, v in out.items()}
+        T_NS = scan_frame(c0.points)
+        joints = {k: (gt.parts[k].joint.type, gt.parts[k].joint.origin_world, gt.parts[k].joint.direction_world) for k in moving}
+        labeller = Where2ActLabeller(Path(tmp)) if config.where2act_pulls else None
+        out = {key: [] for key in ("xyz", "normals", "part_ids", "dirs", "scores", "w2a_idx", "w2a_dirs", "w2a_success")}
+        for masked in masks:
+            keep = ~np.isin(c0.part_ids, masked)
+            pts = np.concatenate([c0.points[keep]] + [revealed[k][0] for k in masked])
+            nrm = np.concatenate([c0.normals[keep]] + [revealed[k][1] for k in masked])
+            ids = np.concatenate([c0.part_ids[keep]] + [revealed[k][2] for k in masked])
+            ok = sealable(pts, nrm, ids)
+            idx = farthest_point_indices(pts, config.n_points, rng)
+            pts, nrm, ids, ok = pts[idx], nrm[idx], ids[idx], ok[idx]
+            live = {k: j for k, j in joints.items() if k not in masked}
+            dirs, scores = rule_labels(pts, nrm, ids, live, ok, rng, config.n_dirs)
+            out["xyz"].append((pts @ T_NS[:3, :3].T + T_NS[:3, 3]).astype(np.float32))
+            out["normals"].append(nrm.astype(np.float32))
+            out["part_ids"].append(ids.astype(np.int8))
+            out["dirs"].append(dirs.astype(np.float16))
+            out["scores"].append(scores.astype(np.float16))
+            if labeller is not None:  # the same points and direction cone, labelled by executing the pull
+                w_idx = rng.choice(len(pts), config.where2act_pulls, replace=False)
+                w_dirs = dirs[w_idx, rng.integers(0, config.n_dirs, len(w_idx))]
+                out["w2a_idx"].append(w_idx)
+                out["w2a_dirs"].append(w_dirs.astype(np.float32))
+                out["w2a_success"].append(np.array([labeller.pull(pts[i].astype(float), d, int(ids[i]))[0]
+                                                    for i, d in zip(w_idx, w_dirs)]))
+    arrays = {k: np.stack(v) for k, v in out.items() if v}
+    arrays["T_NS"] = T_NS
+    return arrays
 
 
 def _build_one(job) -> str:

@@ -1,9 +1,11 @@
 """`drake-recon train interaction`: the critic first, then all three decoders under its guidance.
 
-Phase 1 fits the critic (MSE to the rule's score of each labelled direction). Phase 2 adds
-the proposal decoder (cosine loss to the best labelled direction, on points where some
-pull works) and the interactability decoder (MSE to the frozen critic's mean over 100
-directions sampled around that direction), with the paper's loss weights (1, 1, 50).
+Phase 1 fits the critic (MSE to the label of each labelled pull: the rule's score, or
+Where2Act's 0/1 outcome). Phase 2 adds the proposal decoder (cosine loss to the best
+labelled direction, on points where some labelled pull works) and the interactability
+decoder (MSE to the critic's mean over 100 directions sampled around the proposal, as
+Where2Act scores a point by its critic over its actor's proposals; neither the critic nor
+the proposal learns from this term), with the paper's loss weights (1, 1, 50).
 Adam 1e-3, weight decay 1e-4, random rotation about the vertical (the authors' release).
 """
 
@@ -35,30 +37,52 @@ GUIDE_POINTS = 512  # points per cloud that carry the interactability loss (the 
 class TrainConfig:
     data: str = "data/interaction"
     out: str = str(MODELS_DIR / "interaction.pt")
-    epochs_critic: int = 8
-    epochs_joint: int = 12
+    epochs_critic: int = 6
+    epochs_joint: int = 10
     batch: int = 8
     lr: float = 1e-3
     weight_decay: float = 1e-4
     val_share: float = 0.1  # objects (not states) held out for the model card's metrics
+    labels: str = "rule"  # or "where2act": the executed pulls of `drake-recon data interaction --where2act-pulls`
     seed: int = 0
     threads: int = 2
 
 
 @dc.dataclass
 class States:
+    """Clouds with labelled pulls: ``dirs`` (S, N, K, 3) and ``scores`` (S, N, K), ``weight`` 0 where unlabelled."""
+
     xyz: np.ndarray
     normals: np.ndarray
     dirs: np.ndarray
     scores: np.ndarray
+    weight: np.ndarray
 
     def __len__(self) -> int:
         return len(self.xyz)
 
 
-def load_states(files: list[Path]) -> States:
+def load_states(files: list[Path], labels: str = "rule") -> States:
     parts = [np.load(f) for f in files]
-    return States(*(np.concatenate([p[k] for p in parts]) for k in ("xyz", "normals", "dirs", "scores")))
+    xyz, normals = (np.concatenate([p[k] for p in parts]) for k in ("xyz", "normals"))
+    if labels == "rule":
+        dirs, scores = (np.concatenate([p[k] for p in parts]) for k in ("dirs", "scores"))
+        return States(xyz, normals, dirs, scores, np.ones(scores.shape, np.float16))
+    if labels != "where2act":
+        raise InputError(f"unknown label source {labels!r}; use 'rule' or 'where2act'")
+    if any("w2a_idx" not in p for p in parts):
+        raise InputError("the data holds no Where2Act pulls: build it with `drake-recon data interaction --where2act-pulls N`")
+    # Sparse: one slot per point, filled where a pull was executed there.
+    S, N = xyz.shape[:2]
+    dirs = np.zeros((S, N, 1, 3), np.float16)
+    scores = np.zeros((S, N, 1), np.float16)
+    weight = np.zeros((S, N, 1), np.float16)
+    idx, d, ok = (np.concatenate([p[k] for p in parts]) for k in ("w2a_idx", "w2a_dirs", "w2a_success"))
+    rows = np.repeat(np.arange(S), idx.shape[1])
+    dirs[rows, idx.ravel(), 0] = d.reshape(-1, 3)
+    scores[rows, idx.ravel(), 0] = ok.ravel()
+    weight[rows, idx.ravel(), 0] = 1
+    return States(xyz, normals, dirs, scores, weight)
 
 
 def split_files(data: Path, val_share: float) -> tuple[list[Path], list[Path]]:
@@ -94,7 +118,8 @@ def to_batch(states: States, idx: np.ndarray) -> dict:
     return {"xyz": torch.from_numpy(states.xyz[idx].astype(np.float32)),
             "normals": torch.from_numpy(states.normals[idx].astype(np.float32)),
             "dirs": torch.from_numpy(states.dirs[idx].astype(np.float32)),
-            "scores": torch.from_numpy(states.scores[idx].astype(np.float32))}
+            "scores": torch.from_numpy(states.scores[idx].astype(np.float32)),
+            "weight": torch.from_numpy(states.weight[idx].astype(np.float32))}
 
 
 def guide_directions(best: torch.Tensor, n: int, spread_deg: float, gen: torch.Generator) -> torch.Tensor:
@@ -111,18 +136,21 @@ def guide_directions(best: torch.Tensor, n: int, spread_deg: float, gen: torch.G
 
 def losses(net: InteractionNet, batch: dict, joint: bool, gen: torch.Generator) -> dict[str, torch.Tensor]:
     feats = net.features(batch["xyz"], batch["normals"])
-    out = {"critic": torch.nn.functional.mse_loss(net.score(feats, batch["dirs"]), batch["scores"])}
+    w = batch["weight"]
+    err = (net.score(feats, batch["dirs"]) - batch["scores"]).square()
+    out = {"critic": (err * w).sum() / w.sum().clamp(min=1)}
     if not joint:
         return out
-    best_score, best_k = batch["scores"].max(-1)
+    best_score, best_k = (batch["scores"] * w).max(-1)
     best_dir = torch.gather(batch["dirs"], 2, best_k[..., None, None].expand(-1, -1, 1, 3)).squeeze(2)
     works = best_score > 0
-    cos = (net.propose(feats) * best_dir).sum(-1)
+    proposal = net.propose(feats)
+    cos = (proposal * best_dir).sum(-1)
     out["proposal"] = (1 - cos)[works].mean() if works.any() else cos.sum() * 0
     sel = torch.randint(0, feats.shape[1], (feats.shape[0], GUIDE_POINTS), generator=gen)
     f_sel = torch.gather(feats, 1, sel[..., None].expand(-1, -1, feats.shape[-1]))
     with torch.no_grad():  # the critic guides; it is not trained by this term
-        d_sel = torch.gather(best_dir, 1, sel[..., None].expand(-1, -1, 3))
+        d_sel = torch.gather(proposal, 1, sel[..., None].expand(-1, -1, 3))
         target = net.score(f_sel.detach(), guide_directions(d_sel, N_GUIDE_DIRS, PROPOSAL_SPREAD_DEG, gen)).mean(-1)
     out["interactability"] = torch.nn.functional.mse_loss(net.interactable(f_sel), target)
     return out
@@ -143,7 +171,7 @@ def evaluate(net: InteractionNet, states: States) -> dict[str, float]:
     for i in range(len(states)):
         b = to_batch(states, np.array([i]))
         f = net.features(b["xyz"], b["normals"])
-        mse.append(torch.nn.functional.mse_loss(net.score(f, b["dirs"]), b["scores"]).item())
+        mse.append(torch.nn.functional.mse_loss(net.score(f, b["dirs"]), b["scores"]).item())  # vs the rule
         best_score, best_k = b["scores"][0].max(-1)
         best_dir = b["dirs"][0][torch.arange(len(best_k)), best_k]
         works = best_score > 0
@@ -167,7 +195,8 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
     rng = np.random.default_rng(config.seed)
     gen = torch.Generator().manual_seed(config.seed)
     train_files, val_files = split_files(Path(config.data), config.val_share)
-    tr, va = load_states(train_files), load_states(val_files) if val_files else None
+    tr = load_states(train_files, config.labels)
+    va = load_states(val_files, "rule") if val_files else None  # judged by the rule either way, so the two compare
     say = (lambda *_: None) if quiet else (lambda m: print(f"[train] {m}", file=sys.stderr, flush=True))
     say(f"{len(tr)} training states from {len(train_files)} objects, {len(va) if va else 0} validation states")
     net = InteractionNet(InteractionNetConfig())
@@ -209,12 +238,16 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
     metrics = {k: v for k, v in metrics.items() if k not in ("phase", "epoch")}
     card = {
         "name": "Interaction network (interactability map, pull proposals, critic)",
-        "summary": "PointNeXt-style backbone (plain PyTorch, CPU) with the paper's three decoders, trained on rule labels "
-                   "(the paper's physics rule, zeroed where the suction cup cannot seal) of scans of the project's generated objects.",
+        "summary": "PointNeXt-style backbone (plain PyTorch, CPU) with the paper's three decoders, trained on "
+                   + ("rule labels (the paper's physics rule, zeroed where the suction cup cannot seal)" if config.labels == "rule"
+                      else "Where2Act-style labels (pulls executed in Drake by a free-floating cup)")
+                   + " of noisy scans of the project's generated objects.",
         "facts": {"data": f"{len(train_files)} training objects ({len(tr)} states: rest and parts masked out), "
                           f"{len(val_files)} held-out training-split objects for validation; `drake-recon data interaction`",
-                  "command": f"drake-recon train interaction --data {config.data} --out {config.out} --epochs-critic "
-                             f"{config.epochs_critic} --epochs-joint {config.epochs_joint}",
+                  "labels": "the paper's rule with the cup's sealability" if config.labels == "rule" else
+                            "Where2Act-style: executed pulls of a free-floating cup in Drake, success 0/1",
+                  "command": f"drake-recon train interaction --data {config.data} --labels {config.labels} --out {config.out} "
+                             f"--epochs-critic {config.epochs_critic} --epochs-joint {config.epochs_joint}",
                   "training_time": f"{wall / 60:.1f} min on {platform.processor() or platform.machine()} "
                                    f"({torch.get_num_threads()} threads, CPU)",
                   "parameters": sum(p.numel() for p in net.parameters()),
