@@ -6,13 +6,12 @@ errors (x1e2) and the success rate side by side. Run:
 """
 
 import argparse
-import multiprocessing
 import sys
 import tempfile
 
 import numpy as np
 
-from drake_recon.bench import WORKERS, interact_one
+from drake_recon.bench import InteractJob, run_jobs
 from drake_recon.objects.categories import CATEGORIES, seeds_of
 
 if __name__ == "__main__":
@@ -20,12 +19,11 @@ if __name__ == "__main__":
     ap.add_argument("--per-category", type=int, default=1)
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as work:
-        jobs = [(c, s, work, cup) for cup in ("constraint", "force") for c in CATEGORIES for s in seeds_of("test", args.per_category)]
-        with multiprocessing.get_context("spawn").Pool(WORKERS) as pool:
-            results = pool.map(interact_one, jobs)
+        jobs = [InteractJob(c, s, work, cup) for cup in ("constraint", "force") for c in CATEGORIES for s in seeds_of("test", args.per_category)]
+        results = run_jobs(jobs, "cup models")
     print(f"{'model':<11} {'parts':>5} {'success':>8} {'E_mo_dir mean':>14} {'median':>8} {'E_mo_pos mean':>14} {'median':>8}")
     for cup in ("constraint", "force"):
-        parts = [p for (job, (_, _, r)) in zip(jobs, results) if job[3] == cup for p in r["parts"] if not p.get("skipped")]
+        parts = [p for job, r in results if job.cup == cup for p in r["parts"] if not p.get("skipped")]
         e = [p["errors"] for p in parts if "errors" in p]
         d = [x["E_mo_dir"] for x in e]
         q = [x["E_mo_pos"] for x in e if "E_mo_pos" in x]

@@ -1,14 +1,17 @@
 """`drake-recon bench STAGE`: measured figures over held-out objects, as JSON and a Markdown table.
 
-Each stage is one function returning (figures, rows); the paper's figure, where one
+Each stage is one function (split, per_category, work, out) returning (figures, rows), its
+pictures written to out; the paper's figure, where one
 exists, stands beside ours in the table. Later stages register here.
 """
 
 from __future__ import annotations
 
+import dataclasses as dc
 import json
 import multiprocessing
 import shlex
+import shutil
 import statistics
 import sys
 import tempfile
@@ -18,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from drake_recon.config import MODELS_DIR
 from drake_recon.objects.categories import CATEGORIES, generate, seeds_of, split_of
 from drake_recon.objects.export import write_object
 from drake_recon.world import Scenario, build_world
@@ -27,7 +31,7 @@ SCAN_TARGET_S = 1.0
 WORKERS = 2  # the machine's cores
 
 
-def bench_scan(split: str, per_category: int, work: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
+def bench_scan(split: str, per_category: int, work: Path, out: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
     """Generation time per object and scan time per state (rest, and each part fully open)."""
     gen, scan, dome = [], [], []
     per_cat: dict[str, dict] = {}
@@ -76,25 +80,37 @@ def bench_scan(split: str, per_category: int, work: Path) -> tuple[dict, list[tu
     return figures, rows
 
 
-def interact_one(job: tuple) -> tuple[str, int, dict]:
-    """One oracle interaction (a worker process's job): (category, seed, work folder[, cup model])."""
+@dc.dataclass(frozen=True)
+class InteractJob:
+    """One interaction run in a worker process; ``model`` None means oracle actions."""
+
+    category: str
+    seed: int
+    work: str
+    cup: str = "force"
+    model: str | None = None
+
+    @property
+    def name(self) -> str:
+        return f"{self.category}_{self.seed}_{self.cup}_{Path(self.model).stem if self.model else 'oracle'}"
+
+
+def interact_one(job: InteractJob) -> tuple[InteractJob, dict]:
     from drake_recon.interact_job import interact
     from drake_recon.objects.source import ObjectSource
 
-    category, seed, work, *cup = job
-    out = Path(work) / f"{category}_{seed}{'_' + cup[0] if cup else ''}"
-    report = interact(ObjectSource(category=category, seed=seed), out, seed=seed, replay=False, quiet=True, cup=cup[0] if cup else "force")
-    return category, seed, report
+    report = interact(ObjectSource(category=job.category, seed=job.seed), Path(job.work) / job.name, seed=job.seed, replay=False,
+                      quiet=True, cup=job.cup, oracle=job.model is None, **({"model": Path(job.model)} if job.model else {}))
+    return job, report
 
 
-def bench_robot(split: str, per_category: int, work: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
+def bench_robot(split: str, per_category: int, work: Path, out: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
     """The oracle interaction loop over held-out objects, two worker processes."""
-    jobs = [(c, s, str(work)) for c in CATEGORIES for s in seeds_of(split, per_category)]
-    with multiprocessing.get_context("spawn").Pool(WORKERS) as pool:
-        reports = list(tqdm(pool.imap_unordered(interact_one, jobs), total=len(jobs), desc="bench robot", unit="object", file=sys.stderr))
+    jobs = [InteractJob(c, s, str(work)) for c in CATEGORIES for s in seeds_of(split, per_category)]
     parts = {c: [] for c in CATEGORIES}
     listing = []
-    for category, seed, report in sorted(reports, key=lambda r: (CATEGORIES.index(r[0]), r[1])):
+    for job, report in run_jobs(jobs, "bench robot"):
+        category, seed = job.category, job.seed
         parts[category] += [p for p in report["parts"] if not p.get("skipped")]
         listing += [{"category": category, "seed": seed, "part": p["part"], "success": p["success"],
                      "result": p.get("reason") or (p["actions"][-1]["result"] if p.get("actions") else ""),
@@ -128,6 +144,107 @@ def bench_robot(split: str, per_category: int, work: Path) -> tuple[dict, list[t
     return figures, rows
 
 
+PAPER_A_ACTION = {"storage": 0.21, "table": 0.25, "refrigerator": 0.25, "microwave": 0.68, "dishwasher": 0.58, "oven": 0.38,
+                  "trashcan": 0.58}
+LABEL_SOURCES = {"rule": "interaction.pt", "where2act": "interaction_where2act.pt"}
+
+
+def bench_interaction(split: str, per_category: int, work: Path, out: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
+    """Label cost, network speed, and the network-driven loop with the Fetch, for both label sources in one run."""
+    from perception.interaction_net import InteractionNet
+
+    nets = {k: InteractionNet.load(MODELS_DIR / f) for k, f in LABEL_SOURCES.items()}  # fail before the minutes of work
+    timing = label_and_inference_times(nets, split, work)
+    jobs = [InteractJob(c, s, str(work), model=str(MODELS_DIR / f)) for f in LABEL_SOURCES.values()
+            for c in CATEGORIES for s in seeds_of(split, per_category)]
+    runs = run_jobs(jobs, "bench interaction")
+    figures: dict = {**timing}
+    for source, f in LABEL_SOURCES.items():
+        mine = [(j, r) for j, r in runs if Path(j.model).name == f]
+        per_cat = {}
+        for c in CATEGORIES:
+            rs = [r for j, r in mine if j.category == c]
+            per_cat[c] = {"A_action": sum(r["n_parts_found"] for r in rs) / max(sum(r["n_actions"] for r in rs), 1),
+                          "termination_exact": _mean([float(r["termination_exact"]) for r in rs]),
+                          "parts_found": sum(r["n_parts_found"] for r in rs), "parts_true": sum(r["n_parts_true"] for r in rs),
+                          "actions": sum(r["n_actions"] for r in rs)}
+        reports = [r for _, r in mine]
+        summary = {"A_action": _mean([v["A_action"] for v in per_cat.values()]),  # the paper averages over categories
+                   "termination_exact": _mean([float(r["termination_exact"]) for r in reports]),
+                   "parts_found_share": sum(r["n_parts_found"] for r in reports) / max(sum(r["n_parts_true"] for r in reports), 1),
+                   "per_category": per_cat,
+                   "objects": [{"category": j.category, "seed": j.seed, "A_action": r["A_action"], "found": r["n_parts_found"],
+                                "true": r["n_parts_true"], "actions": r["n_actions"], "stop": r["stop_reason"]} for j, r in mine]}
+        if source == "rule":
+            figures.update({"A_action": summary["A_action"], "termination_exact": summary["termination_exact"],
+                            "parts_found_share": summary["parts_found_share"], "per_category": per_cat, "objects": summary["objects"]})
+        else:
+            figures.update({"A_action_where2act": summary["A_action"], "termination_exact_where2act": summary["termination_exact"],
+                            "parts_found_share_where2act": summary["parts_found_share"], "where2act": summary})
+    figures["executor"] = "the Fetch (robot issue): base placement, IK, compliant pull, restore"
+    figures["masking"] = "opened parts masked out of the cloud by ground-truth part labels until the segmentation network lands"
+    for job, _ in runs:  # one picture per category: the first object's first map, with the chosen action
+        src = Path(job.work) / job.name / "interactability.png"
+        dst = out / f"interaction_{job.category}_{Path(job.model).stem}.png"
+        if src.is_file() and not dst.exists():
+            shutil.copy(src, dst)
+    rows = [("A_action (Fetch executes; mean over categories)", f"{figures['A_action']:.3f}", "0.41 (Where2Act 0.16)", "target >= 0.8"),
+            ("A_action, Where2Act-style labels", f"{figures['A_action_where2act']:.3f}", "0.16", "same network and training"),
+            ("termination_exact (share of objects)", f"{figures['termination_exact']:.3f}", "-", ""),
+            ("termination_exact, Where2Act-style labels", f"{figures['termination_exact_where2act']:.3f}", "-", ""),
+            ("parts found / parts (rule / where2act)", f"{figures['parts_found_share']:.3f} / {figures['parts_found_share_where2act']:.3f}", "-", ""),
+            ("T_test_s (one 4,096-point scan, this CPU)", f"{figures['T_test_s']:.4f}", "0.251 (Where2Act 1.203)", "target < 0.1"),
+            ("T_gen_s (rule, per action sample, incl. sealability)", f"{figures['T_gen_s']:.2e}", "0.0012", ""),
+            ("T_gen_where2act_s (one pull executed in Drake)", f"{figures['T_gen_where2act_s']:.4f}", "18.044", "")]
+    rows += [(f"{c}: A_action rule / where2act (found/true, actions)",
+              f"{v['A_action']:.2f} / {figures['where2act']['per_category'][c]['A_action']:.2f} ({v['parts_found']}/{v['parts_true']}, "
+              f"{v['actions']})", f"{PAPER_A_ACTION[c]:.2f}", "") for c, v in figures["per_category"].items()]
+    rows.append(("masking", "ground-truth part labels (segmentation: issue 5)", "", ""))
+    return figures, rows
+
+
+def label_and_inference_times(nets: dict, split: str, work: Path) -> dict:
+    """T_gen of both label sources and T_test of the network, on one held-out object per category."""
+    from perception.interaction_data import scan_frame
+    from perception.interaction_rules import rule_labels, sealable
+    from perception.where2act_labels import Where2ActLabeller
+
+    rule_s, w2a_s, test_s = [], [], []
+    for c in tqdm(CATEGORIES, desc="label and inference times", unit="object", file=sys.stderr):
+        seed = seeds_of(split, 1)[0]
+        gt = write_object(generate(c, seed), work / f"timing_{c}", split=split_of(seed))
+        world = build_world(Scenario(object_dir=str(work / f"timing_{c}")))
+        rng = np.random.default_rng(seed)
+        scan = Scanner(world).scan(world.diagram.CreateDefaultContext(), rng)
+        joints = {k: (p.joint.type, p.joint.origin_world, p.joint.direction_world) for k, p in enumerate(gt.parts) if p.joint}
+        t0 = time.perf_counter()
+        ok = sealable(scan.points, scan.normals, scan.part_ids)
+        dirs, _ = rule_labels(scan.points, scan.normals, scan.part_ids, joints, ok, rng)
+        rule_s.append((time.perf_counter() - t0) / dirs[..., 0].size)
+        labeller = Where2ActLabeller(work / f"timing_{c}")
+        for i in rng.choice(len(scan.points), 10, replace=False):
+            t0 = time.perf_counter()
+            labeller.pull(scan.points[i].astype(float), dirs[i, 0], int(scan.part_ids[i]))
+            w2a_s.append(time.perf_counter() - t0)
+        T = scan_frame(scan.points)
+        idx = np.random.default_rng(0).permutation(len(scan.points))[:4096]
+        pts = scan.points[idx] @ T[:3, :3].T + T[:3, 3]
+        for _ in range(3):
+            t0 = time.perf_counter()
+            nets["rule"].predict(pts, scan.normals[idx])
+            test_s.append(time.perf_counter() - t0)
+    return {"T_gen_s": statistics.median(rule_s), "T_gen_where2act_s": statistics.median(w2a_s), "T_test_s": statistics.median(test_s),
+            "T_gen_note": "rule: sealability + scores of 10 directions per point, per (point, direction); "
+                          "where2act: one 1.5 s pull of a free-floating cup simulated in Drake"}
+
+
+def run_jobs(jobs: list[InteractJob], desc: str) -> list[tuple[InteractJob, dict]]:
+    """Interaction runs in worker processes, in category then seed order."""
+    with multiprocessing.get_context("spawn").Pool(WORKERS) as pool:
+        done = list(tqdm(pool.imap_unordered(interact_one, jobs), total=len(jobs), desc=desc, unit="object", file=sys.stderr))
+    return sorted(done, key=lambda r: (CATEGORIES.index(r[0].category), r[0].seed, str(r[0].model)))
+
+
 def _mean(xs) -> float:
     return float(np.mean(xs)) if xs else float("nan")
 
@@ -136,14 +253,14 @@ def _median(xs) -> float:
     return float(np.median(xs)) if xs else float("nan")
 
 
-STAGES = {"scan": bench_scan, "robot": bench_robot}
+STAGES = {"scan": bench_scan, "robot": bench_robot, "interaction": bench_interaction}
 
 
 def run_bench(stage: str, split: str, per_category: int, out: Path) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     command = f"drake-recon bench {stage} --split {split} --per-category {per_category} --out {shlex.quote(str(out))}"
     with tempfile.TemporaryDirectory(prefix=f"bench_{stage}_") as work:
-        figures, rows = STAGES[stage](split, per_category, Path(work))
+        figures, rows = STAGES[stage](split, per_category, Path(work), out)
     figures = {"stage": stage, "split": split, "per_category_n": per_category, "command": command, **figures}
     (out / f"{stage}.json").write_text(json.dumps(figures, indent=1) + "\n")
     table = [f"# bench {stage} ({split} split, {per_category} per category)", "",

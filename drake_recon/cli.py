@@ -132,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_interact)
 
     p = sub.add_parser("bench", help="measure a stage over held-out objects; writes STAGE.json and STAGE.md")
-    p.add_argument("stage", choices=("scan", "robot"))
+    p.add_argument("stage", choices=("scan", "robot", "interaction"))
     p.add_argument("--split", choices=("train", "test"), default="test")
     p.add_argument("--per-category", type=int, default=3)
     p.add_argument("--out", required=True)

@@ -280,7 +280,7 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, syste
         idx = keep[farthest_point_indices(c0.points[keep], PAPER.n_points, rng)]
         pts, nrm = c0.points[idx].astype(float), c0.normals[idx]
         ti = time.perf_counter()
-        system.get_input_port().FixValue(sys_context, point_cloud(pts @ T_NS[:3, :3].T + T_NS[:3, 3], nrm))
+        system.get_input_port().FixValue(sys_context, point_cloud(_apply(T_NS, pts), nrm))
         I = system.GetOutputPort("interactability").Eval(sys_context)
         D = system.GetOutputPort("directions").Eval(sys_context)
         t_infer.append(time.perf_counter() - ti)
@@ -294,7 +294,7 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, syste
             break
         action = Action(pts[i], D[i] / np.linalg.norm(D[i]), float(I[i]))
         if not actions:
-            interactability_picture(pts @ T_NS[:3, :3].T + T_NS[:3, 3], I, pts[i] @ T_NS[:3, :3].T + T_NS[:3, 3], action.direction,
+            interactability_picture(_apply(T_NS, pts), I, _apply(T_NS, pts[i]), action.direction, _apply(T_NS, c0.camera_poses[0][:3, 3]),
                                     out / "interactability.png", f"I0 of {gt.category} ({n_hot} points above T_a)")
         q_before = world.joint_positions(exe.context)
         o = execute(exe, world, action, c0, say, f"action {len(actions) + 1} (I = {action.score:.2f}, {n_hot} hot points)")
@@ -327,6 +327,10 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, syste
              "termination_exact": bool(len(found) == n_true and stop.startswith("terminated") and last_found == len(actions) - 1),
              "infer_s": _mean(t_infer), "actions": actions}
     return results, extra
+
+
+def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p @ T[:3, :3].T + T[:3, 3]
 
 
 def _mean(xs) -> float:

@@ -131,3 +131,9 @@ def test_shipped_weights_load_with_their_card():
     net = InteractionNet.load(MODELS_DIR / "interaction.pt")
     assert net.card["metrics"]["termination_correct"] > 0.8
     assert (MODELS_DIR / "interaction.md").is_file()
+
+
+def test_interact_without_weights_is_a_one_line_error(tmp_path, capsys):
+    code = main(["interact", "--category", "storage", "--seed", "1", "--model", str(tmp_path / "none.pt"), "--out", str(tmp_path / "run")])
+    assert code == 2 and "train interaction" in capsys.readouterr().err
+    assert not (tmp_path / "run" / "object").exists()  # refused before any work
