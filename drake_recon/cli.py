@@ -152,7 +152,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("kind", choices=("interaction",))
     p.add_argument("--data", default="data/interaction")
     p.add_argument("--out", default=str(MODELS_DIR / "interaction.pt"))
-    p.add_argument("--epochs-critic", type=int, default=6, help="phase 1: the critic alone")
+    p.add_argument("--epochs-critic", type=int, default=8, help="phase 1: the critic alone")
     p.add_argument("--epochs-joint", type=int, default=10, help="phase 2: all decoders under the critic's guidance")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--labels", choices=("rule", "where2act"), default="rule", help="label source (where2act: the baseline)")

@@ -40,6 +40,9 @@ class InteractionNet(nn.Module):
         self.critic = nn.Sequential(mlp([c + 3, config.critic_width]), nn.Linear(config.critic_width, 1))
         self.actor = nn.Sequential(mlp([c, config.head_width, config.head_width]), nn.Linear(config.head_width, 3))
         self.interactability = nn.Sequential(mlp([c, config.head_width]), nn.Linear(config.head_width, 1))
+        # Most pulls score 0 (static body, no seal): start the critic and the map there, not at 0.5.
+        for head in (self.critic, self.interactability):
+            nn.init.constant_(head[-1].bias, -3.0)
 
     def features(self, xyz: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
         """(B, N, 3) normalised points and normals -> (B, N, C)."""

@@ -6,7 +6,8 @@ labelled direction, on points where some labelled pull works) and the interactab
 decoder (MSE to the critic's mean over 100 directions sampled around the proposal, as
 Where2Act scores a point by its critic over its actor's proposals; neither the critic nor
 the proposal learns from this term), with the paper's loss weights (1, 1, 50).
-Adam 1e-3, weight decay 1e-4, random rotation about the vertical (the authors' release).
+Adam with weight decay 1e-4 (the authors' release) at 2e-3 with a cosine decay in each
+phase; a random yaw of up to 15 degrees (the release turns the cloud by any yaw).
 """
 
 from __future__ import annotations
@@ -37,11 +38,15 @@ GUIDE_POINTS = 512  # points per cloud that carry the interactability loss (the 
 class TrainConfig:
     data: str = "data/interaction"
     out: str = str(MODELS_DIR / "interaction.pt")
-    epochs_critic: int = 6
+    epochs_critic: int = 8
     epochs_joint: int = 10
     batch: int = 8
-    lr: float = 1e-3
+    lr: float = 2e-3  # cosine decay in each phase
     weight_decay: float = 1e-4
+    # The release trains at 1e-3 and turns the cloud by any yaw; so trained, the critic stayed at
+    # the label mean for three epochs. The robot always scans from the front: a jitter keeps the
+    # front a front, and with 2e-3 the critic learns from the first epoch.
+    yaw_jitter_deg: float = 15.0
     val_share: float = 0.1  # objects (not states) held out for the model card's metrics
     labels: str = "rule"  # or "where2act": the executed pulls of `drake-recon data interaction --where2act-pulls`
     seed: int = 0
@@ -101,11 +106,11 @@ def split_files(data: Path, val_share: float) -> tuple[list[Path], list[Path]]:
     return train, val
 
 
-def rotate_about_vertical(batch: dict, rng: np.random.Generator) -> dict:
-    """Random yaw about the box centre's vertical line, applied to points, normals and directions."""
+def rotate_about_vertical(batch: dict, rng: np.random.Generator, max_deg: float) -> dict:
+    """Random yaw up to ``max_deg`` about the box centre's vertical line, on points, normals and directions."""
     out = dict(batch)
     for b in range(len(batch["xyz"])):
-        a = rng.uniform(0, 2 * np.pi)
+        a = np.deg2rad(rng.uniform(-max_deg, max_deg))
         R = torch.tensor([[math.cos(a), -math.sin(a), 0], [math.sin(a), math.cos(a), 0], [0, 0, 1]], dtype=torch.float32)
         c = torch.tensor([0.5, 0.5, 0.0])
         out["xyz"][b] = (batch["xyz"][b] - c) @ R.T + c
@@ -212,17 +217,21 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
         step = 0
         phases = [("critic", config.epochs_critic), ("joint", config.epochs_joint)]
         for phase, epochs in phases:
+            for group in opt.param_groups:
+                group["lr"] = config.lr
+            decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs * math.ceil(len(tr) / config.batch), 1))
             for epoch in range(epochs):
                 order = rng.permutation(len(tr))
                 bar = tqdm(range(0, len(order), config.batch), desc=f"{phase} {epoch + 1}/{epochs}", unit="batch",
                            file=sys.stderr, disable=quiet)
                 for s in bar:
-                    batch = rotate_about_vertical(to_batch(tr, order[s:s + config.batch]), rng)
+                    batch = rotate_about_vertical(to_batch(tr, order[s:s + config.batch]), rng, config.yaw_jitter_deg)
                     parts = losses(net, batch, phase == "joint", gen)
                     loss = total(parts)
                     opt.zero_grad()
                     loss.backward()
                     opt.step()
+                    decay.step()
                     step += 1
                     vals = {k: v.item() for k, v in parts.items()}
                     log.writerow([phase, epoch, step, *(f"{vals.get(k, float('nan')):.5f}" for k in ("critic", "proposal", "interactability")),
