@@ -92,7 +92,8 @@ def cmd_train(args) -> None:
     from perception.train_interaction import TrainConfig, train
 
     train(TrainConfig(data=args.data, out=args.out, epochs_critic=args.epochs_critic, epochs_joint=args.epochs_joint,
-                      batch=args.batch, labels=args.labels, seed=args.seed), quiet=args.quiet)
+                      batch=args.batch, labels=args.labels, interactability_target=args.map_target, seed=args.seed),
+          quiet=args.quiet)
 
 
 def cmd_demo(args) -> None:
@@ -152,10 +153,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("kind", choices=("interaction",))
     p.add_argument("--data", default="data/interaction")
     p.add_argument("--out", default=str(MODELS_DIR / "interaction.pt"))
-    p.add_argument("--epochs-critic", type=int, default=8, help="phase 1: the critic alone")
-    p.add_argument("--epochs-joint", type=int, default=10, help="phase 2: all decoders under the critic's guidance")
+    p.add_argument("--epochs-critic", type=int, default=6, help="phase 1: the critic alone")
+    p.add_argument("--epochs-joint", type=int, default=8, help="phase 2: all decoders under the critic's guidance")
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--labels", choices=("rule", "where2act"), default="rule", help="label source (where2act: the baseline)")
+    p.add_argument("--map-target", choices=("labels", "critic"), default="labels",
+                   help="the interactability map's target with rule labels: the best labelled pull, or the critic's mean (the paper's)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)

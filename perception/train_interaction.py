@@ -3,9 +3,12 @@
 Phase 1 fits the critic (MSE to the label of each labelled pull: the rule's score, or
 Where2Act's 0/1 outcome). Phase 2 adds the proposal decoder (cosine loss to the best
 labelled direction, on points where some labelled pull works) and the interactability
-decoder (MSE to the critic's mean over 100 directions sampled around the proposal, as
-Where2Act scores a point by its critic over its actor's proposals; neither the critic nor
-the proposal learns from this term), with the paper's loss weights (1, 1, 50).
+decoder, with the paper's loss weights (1, 1, 50). The map's target is either the paper's
+(``critic``: the critic's mean over 100 directions sampled around the proposal, as
+Where2Act scores a point by its critic over its actor's proposals; neither learns from
+this term) or, where the labels are dense (the rule), the best labelled pull at the point
+(``labels``, the default for rule labels): within this CPU's hour the critic explains
+only part of the labels' variance, and a map regressed on it stayed under T_a everywhere.
 Adam with weight decay 1e-4 (the authors' release) at 2e-3 with a cosine decay in each
 phase; a random yaw of up to 15 degrees (the release turns the cloud by any yaw).
 """
@@ -38,8 +41,8 @@ GUIDE_POINTS = 512  # points per cloud that carry the interactability loss (the 
 class TrainConfig:
     data: str = "data/interaction"
     out: str = str(MODELS_DIR / "interaction.pt")
-    epochs_critic: int = 8
-    epochs_joint: int = 10
+    epochs_critic: int = 6
+    epochs_joint: int = 8
     batch: int = 8
     lr: float = 2e-3  # cosine decay in each phase
     weight_decay: float = 1e-4
@@ -49,6 +52,7 @@ class TrainConfig:
     yaw_jitter_deg: float = 15.0
     val_share: float = 0.1  # objects (not states) held out for the model card's metrics
     labels: str = "rule"  # or "where2act": the executed pulls of `drake-recon data interaction --where2act-pulls`
+    interactability_target: str = "labels"  # or "critic" (the paper's); sparse Where2Act labels always use "critic"
     seed: int = 0
     threads: int = 2
 
@@ -139,7 +143,7 @@ def guide_directions(best: torch.Tensor, n: int, spread_deg: float, gen: torch.G
     return c[..., None] * best[..., None, :] + s[..., None] * (phi.cos()[..., None] * e1[..., None, :] + phi.sin()[..., None] * e2[..., None, :])
 
 
-def losses(net: InteractionNet, batch: dict, joint: bool, gen: torch.Generator) -> dict[str, torch.Tensor]:
+def losses(net: InteractionNet, batch: dict, joint: bool, gen: torch.Generator, map_target: str = "critic") -> dict[str, torch.Tensor]:
     feats = net.features(batch["xyz"], batch["normals"])
     w = batch["weight"]
     err = (net.score(feats, batch["dirs"]) - batch["scores"]).square()
@@ -154,9 +158,12 @@ def losses(net: InteractionNet, batch: dict, joint: bool, gen: torch.Generator) 
     out["proposal"] = (1 - cos)[works].mean() if works.any() else cos.sum() * 0
     sel = torch.randint(0, feats.shape[1], (feats.shape[0], GUIDE_POINTS), generator=gen)
     f_sel = torch.gather(feats, 1, sel[..., None].expand(-1, -1, feats.shape[-1]))
-    with torch.no_grad():  # the critic guides; it is not trained by this term
-        d_sel = torch.gather(proposal, 1, sel[..., None].expand(-1, -1, 3))
-        target = net.score(f_sel.detach(), guide_directions(d_sel, N_GUIDE_DIRS, PROPOSAL_SPREAD_DEG, gen)).mean(-1)
+    if map_target == "labels":
+        target = torch.gather(best_score, 1, sel)
+    else:
+        with torch.no_grad():  # the critic guides; it is not trained by this term
+            d_sel = torch.gather(proposal, 1, sel[..., None].expand(-1, -1, 3))
+            target = net.score(f_sel.detach(), guide_directions(d_sel, N_GUIDE_DIRS, PROPOSAL_SPREAD_DEG, gen)).mean(-1)
     out["interactability"] = torch.nn.functional.mse_loss(net.interactable(f_sel), target)
     return out
 
@@ -215,10 +222,11 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
         log = csv.writer(fh)
         log.writerow(["phase", "epoch", "step", "critic", "proposal", "interactability", "total", "wall_s"])
         step = 0
-        phases = [("critic", config.epochs_critic), ("joint", config.epochs_joint)]
-        for phase, epochs in phases:
-            for group in opt.param_groups:
-                group["lr"] = config.lr
+        phases = [("critic", config.epochs_critic, config.lr), ("joint", config.epochs_joint, config.lr / 2)]
+        map_target = "critic" if config.labels == "where2act" else config.interactability_target
+        for phase, epochs, lr in phases:
+            for group in opt.param_groups:  # a full restart of the rate in phase 2 undid the critic's progress
+                group["lr"] = group["initial_lr"] = lr
             decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs * math.ceil(len(tr) / config.batch), 1))
             for epoch in range(epochs):
                 order = rng.permutation(len(tr))
@@ -226,7 +234,7 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
                            file=sys.stderr, disable=quiet)
                 for s in bar:
                     batch = rotate_about_vertical(to_batch(tr, order[s:s + config.batch]), rng, config.yaw_jitter_deg)
-                    parts = losses(net, batch, phase == "joint", gen)
+                    parts = losses(net, batch, phase == "joint", gen, map_target)
                     loss = total(parts)
                     opt.zero_grad()
                     loss.backward()
@@ -261,6 +269,8 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
                                    f"({torch.get_num_threads()} threads, CPU)",
                   "parameters": sum(p.numel() for p in net.parameters()),
                   "loss_weights": "critic 1, proposal 1, interactability 50",
+                  "interactability_target": "the critic's mean around the proposal (the paper's)" if map_target == "critic"
+                                            else "the best labelled pull at the point",
                   "log": str(log_path)},
         "metrics": metrics,
         "config": {"train": dc.asdict(config), "net": dc.asdict(net.config)},
