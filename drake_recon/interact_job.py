@@ -120,7 +120,12 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
     if oracle:
         results, extra = _oracle_parts(exe, world, gt, c0, rng, say), {}
     else:
-        results, extra = _network_loop(exe, world, gt, c0, InteractionSystem(net), loop or LoopConfig(), rng, out, say)
+        if loop is None:
+            T_a, why = net.T_a
+            loop = LoopConfig(selection=SelectionConfig(T_a=T_a))
+            say(f"termination: Count(I > {T_a:.2f}) < {loop.selection.T_c}, T_a {why}")
+        results, extra = _network_loop(exe, world, gt, c0, InteractionSystem(net), loop, rng, out, say)
+        extra["T_a"] = loop.selection.T_a
     if visualizer is not None:
         visualizer.StopRecording()
         visualizer.PublishRecording()

@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from drake_recon.config import PAPER
 from drake_recon.errors import InputError
 from perception.backbone import BackboneConfig, PointBackbone, mlp
 
@@ -69,6 +70,12 @@ class InteractionNet(nn.Module):
         nrm = torch.tensor(np.asarray(normals, np.float32))[None]
         f = self.features(xyz, nrm)
         return self.interactable(f)[0].numpy(), self.propose(f)[0].numpy()
+
+    @property
+    def T_a(self) -> tuple[float, str]:
+        """The map threshold for termination: calibrated on held-out objects at training, else the paper's."""
+        calibrated = getattr(self, "card", {}).get("metrics", {}).get("T_a_calibrated")
+        return (float(calibrated), "calibrated on held-out training objects (model card)") if calibrated else (PAPER.T_a, "the paper's")
 
     def save(self, path: Path, card: dict) -> None:
         torch.save({"config": dc.asdict(self.config), "state": self.state_dict(), "card": card}, path)

@@ -173,13 +173,17 @@ def total(parts: dict[str, torch.Tensor]) -> torch.Tensor:
     return sum(w[k] * v for k, v in parts.items())
 
 
+T_A_GRID = np.round(np.arange(0.30, 0.951, 0.05), 2)  # candidate map thresholds for the calibration
+
+
 @torch.no_grad()
 def evaluate(net: InteractionNet, states: States) -> dict[str, float]:
     """Validation figures: critic MSE, proposal error, and the two decisions the loop makes with I:
-    the top point is a good action (rule score above 0.5), and termination fires exactly on
-    clouds with no unmasked movable part."""
+    the top point is a good action (rule score above 0.5), and termination fires exactly on the
+    clouds where no movable part the cup can seal on is left (fewer than T_c points with a
+    working pull), at the paper's T_a and at the T_a of the grid that does best (ties: higher)."""
     net.eval()
-    mse, cos_err, top_good, term_ok, n_live = [], [], 0, 0, 0
+    mse, cos_err, top_good, maps, live = [], [], 0, [], []
     for i in range(len(states)):
         b = to_batch(states, np.array([i]))
         f = net.features(b["xyz"], b["normals"])
@@ -190,15 +194,22 @@ def evaluate(net: InteractionNet, states: States) -> dict[str, float]:
         if works.any():
             cos_err.append((1 - (net.propose(f)[0] * best_dir).sum(-1))[works].mean().item())
         I = net.interactable(f)[0]
-        live = bool((best_score > PAPER.T_a).sum() >= PAPER.T_c)
-        stops = bool((I > PAPER.T_a).sum() < PAPER.T_c)
-        term_ok += stops != live
-        if live:
-            n_live += 1
+        maps.append(I.numpy())
+        live.append(bool(works.sum() >= PAPER.T_c))
+        if live[-1]:
             top_good += best_score[I.argmax()].item() > 0.5
     net.train()
+    live = np.array(live)
+
+    def correct(T_a: float) -> float:
+        stops = np.array([np.count_nonzero(I > T_a) < PAPER.T_c for I in maps])
+        return float(np.mean(stops != live))
+
+    scores = [correct(t) for t in T_A_GRID]
+    best = int(len(scores) - 1 - np.argmax(scores[::-1]))
     return {"critic_mse": float(np.mean(mse)), "proposal_1_minus_cos": float(np.mean(cos_err)) if cos_err else float("nan"),
-            "top_point_good": top_good / max(n_live, 1), "termination_correct": term_ok / len(states)}
+            "top_point_good": top_good / max(int(live.sum()), 1), "termination_correct": correct(PAPER.T_a),
+            "T_a_calibrated": float(T_A_GRID[best]), "termination_correct_calibrated": scores[best]}
 
 
 def train(config: TrainConfig, quiet: bool = False) -> dict:

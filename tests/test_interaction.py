@@ -91,7 +91,9 @@ def test_training_writes_weights_log_and_card(tiny_model):
     assert path.is_file() and path.with_suffix(".csv").is_file() and "Validation" in path.with_suffix(".md").read_text()
     lines = path.with_suffix(".csv").read_text().splitlines()
     assert lines[0].startswith("phase") and any(l.startswith("joint") for l in lines[1:])
-    assert set(card["metrics"]) == {"critic_mse", "proposal_1_minus_cos", "top_point_good", "termination_correct"}
+    assert set(card["metrics"]) == {"critic_mse", "proposal_1_minus_cos", "top_point_good", "termination_correct",
+                                    "T_a_calibrated", "termination_correct_calibrated"}
+    assert card["metrics"]["termination_correct_calibrated"] >= card["metrics"]["termination_correct"]
 
 
 def test_the_leaf_system_maps_a_cloud_to_I_and_directions(tiny_model, states):
