@@ -18,7 +18,7 @@ def test_oracle_interaction_opens_fits_and_restores_a_drawer(tmp_path, capsys, c
     assert "ORACLE MODE" in capsys.readouterr().err
     part = report["parts"][0]
     assert part["success"] and part["type_correct"] and part["restored"]
-    assert part["errors"]["angle_deg"] < 2.0
+    assert part["errors"]["angle_deg"] < {"force": 2.0, "constraint": 4.0}[cup]  # the constraint's tip wanders (README)
     assert part["opened_fraction"] > 0.3
     assert report["success_rate"] == 1.0
     assert (tmp_path / "replay.html").stat().st_size > 10000  # the Meshcat replay, self-contained
@@ -32,7 +32,7 @@ def test_a_locked_part_is_reported_and_the_run_goes_on(tmp_path):
     upper = f"<upper>{gt.moving_parts[0].joint.upper:.6g}</upper>"
     assert upper in sdf
     (obj_dir / "object.sdf").write_text(sdf.replace(upper, "<upper>0.001</upper>"))
-    report = interact(ObjectSource(path=str(obj_dir)), tmp_path, replay=False, quiet=True)
+    report = interact(ObjectSource(path=str(obj_dir)), tmp_path, replay=False, quiet=True, oracle=True)
     part = report["parts"][0]
     assert not part["success"] and part["opened_fraction"] < 0.05
     assert part["actions"] and all("result" in a for a in part["actions"])
@@ -52,3 +52,13 @@ def test_the_oracle_picks_flat_faces_far_from_the_hinge(scanner_of):
     assert np.linalg.norm(radial) > 0.25  # far from the hinge line
     sel = scan.part_ids == k
     assert 0 < sealable(scan.points[sel], scan.normals[sel]).sum() < sel.sum()  # handles and edges are not sealable
+
+
+def test_the_network_loop_opens_a_cabinet_part_by_part_and_stops(tmp_path, capsys):
+    assert main(["interact", "--category", "storage", "--seed", "5", "--no-replay", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "interact.json").read_text())
+    assert report["oracle"] is False and "ground-truth part labels" in report["note"]
+    assert "GROUND-TRUTH" in capsys.readouterr().err
+    assert report["n_parts_found"] == report["n_parts_true"] == 3 and report["termination_exact"]
+    assert report["A_action"] == 3 / report["n_actions"] and {a["opened_part"] for a in report["actions"]} >= {"drawer_0", "drawer_1", "door_0"}
+    assert (tmp_path / "interactability.png").stat().st_size > 10000

@@ -131,7 +131,8 @@ def test_missing_data_and_weights_are_one_line_errors(tmp_path, capsys):
 
 def test_shipped_weights_load_with_their_card():
     net = InteractionNet.load(MODELS_DIR / "interaction.pt")
-    assert net.card["metrics"]["termination_correct"] > 0.8
+    m = net.card["metrics"]
+    assert m["termination_correct_calibrated"] > 0.8 and m["top_point_good"] > 0.5 and net.T_a[0] == m["T_a_calibrated"]
     assert (MODELS_DIR / "interaction.md").is_file()
 
 
