@@ -49,7 +49,8 @@ def scan_object(source: ObjectSource, out: Path, fractions: dict[str, float], no
 
 def demo(out: Path) -> None:
     """For now the main job scans the default object at rest and with each part opened, then
-    lets the Fetch open every part with oracle actions (the networks come with later issues)."""
+    lets the Fetch open its parts with actions from the interaction network until the loop's
+    termination rule fires (segmentation, completion and the twin come with later issues)."""
     from drake_recon.interact_job import interact
 
     category, seed = DEMO_OBJECT
@@ -63,7 +64,10 @@ def demo(out: Path) -> None:
         scan = scan_state(scanner, fractions, seed=k)
         write_scan(scan, out / name, f"{source.describe()}: {name}")
         print(f"[demo] {name}: {len(scan.points)} points, {int(scan.interior.sum())} interior -> {out / name / 'scan.png'}")
-    print("[demo] the Fetch now opens each part (ORACLE actions: chosen from ground truth)")
+    print("[demo] the Fetch now opens the parts the interaction network points at (opened parts are masked by "
+          "ground-truth labels until the segmentation network lands)")
     report = interact(ObjectSource(path=str(out / "object")), out / "interact")
-    print(f"[demo] done in {time.perf_counter() - t0:.1f} s: scans {out}/*/scan.png, robot run {out / 'interact' / 'interact.json'} "
-          f"(success {report['success_rate']:.0%}), replay {out / 'interact' / 'replay.html'}")
+    print(f"[demo] done in {time.perf_counter() - t0:.1f} s: scans {out}/*/scan.png, interactability "
+          f"{out / 'interact' / 'interactability.png'}, robot run {out / 'interact' / 'interact.json'} "
+          f"({report['n_parts_found']}/{report['n_parts_true']} parts found, A_action {report['A_action']:.2f}), "
+          f"replay {out / 'interact' / 'replay.html'}")

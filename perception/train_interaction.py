@@ -212,6 +212,14 @@ def evaluate(net: InteractionNet, states: States) -> dict[str, float]:
             "T_a_calibrated": float(T_A_GRID[best]), "termination_correct_calibrated": scores[best]}
 
 
+def _shown(path: Path) -> str:
+    """A path as the card shows it: relative to the repository when inside it (cards travel with the weights)."""
+    try:
+        return str(path.resolve().relative_to(MODELS_DIR.parent))
+    except ValueError:
+        return str(path)
+
+
 def train(config: TrainConfig, quiet: bool = False) -> dict:
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
@@ -274,7 +282,7 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
                           f"{len(val_files)} held-out training-split objects for validation; `drake-recon data interaction`",
                   "labels": "the paper's rule with the cup's sealability" if config.labels == "rule" else
                             "Where2Act-style: executed pulls of a free-floating cup in Drake, success 0/1",
-                  "command": f"drake-recon train interaction --data {config.data} --labels {config.labels} --out {config.out} "
+                  "command": f"drake-recon train interaction --data {config.data} --labels {config.labels} --out {_shown(out)} "
                              f"--epochs-critic {config.epochs_critic} --epochs-joint {config.epochs_joint}",
                   "training_time": f"{wall / 60:.1f} min on {platform.processor() or platform.machine()} "
                                    f"({torch.get_num_threads()} threads, CPU)",
@@ -282,7 +290,7 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
                   "loss_weights": "critic 1, proposal 1, interactability 50",
                   "interactability_target": "the critic's mean around the proposal (the paper's)" if map_target == "critic"
                                             else "the best labelled pull at the point",
-                  "log": str(log_path)},
+                  "log": _shown(log_path)},
         "metrics": metrics,
         "config": {"train": dc.asdict(config), "net": dc.asdict(net.config)},
         "history": history,
