@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.pictures import interactability_picture
@@ -38,6 +39,7 @@ from planning.scene import PlanningScene
 MAX_ATTEMPTS = 3  # oracle: actions per part before it is reported as failed
 DEFAULT_MODEL = MODELS_DIR / "interaction.pt"
 MIN_OPENED = 0.1  # evaluation: share of the joint range a successful pull opens at least
+ORACLE_MARGIN = 0.03  # m; every scan point this close to the oracle's point must be sealable too
 MIN_TRAVEL = 0.05  # m; the robot retries elsewhere when its cup moved less than this
 TRIM_START, TRIM_END = 3, 5  # ticks of the recorded pull left out of the fit
 
@@ -62,6 +64,10 @@ def oracle_actions(scan: Scan, gt: GroundTruth, part_index: int, rng: np.random.
     j = gt.parts[part_index].joint
     on = (scan.part_ids == part_index) & ~scan.interior
     ok = sealable(scan.points, scan.normals, scan.part_ids) & on
+    # The oracle wants the safest seal, not any seal: the whole cup rim on sealable surface. Without
+    # this margin it chose points by free edges: a fridge door gave no seal, a storage door's short
+    # pull fitted 90 degrees off (bench robot E_mo_dir 4.5, with the margin 0.002).
+    ok &= np.array([ok[nb].all() for nb in cKDTree(scan.points).query_ball_point(scan.points, ORACLE_MARGIN)])
     if not ok.any():
         return []
     dirs, s = rule_labels(scan.points[on], scan.normals[on], np.zeros(on.sum(), int), {0: (j.type, j.origin_world, j.direction_world)},
