@@ -172,6 +172,7 @@ def bench_interaction(split: str, per_category: int, work: Path, out: Path) -> t
         summary = {"A_action": _mean([v["A_action"] for v in per_cat.values()]),  # the paper averages over categories
                    "termination_exact": _mean([float(r["termination_exact"]) for r in reports]),
                    "parts_found_share": sum(r["n_parts_found"] for r in reports) / max(sum(r["n_parts_true"] for r in reports), 1),
+                   "n_actions": sum(r["n_actions"] for r in reports),  # 0: the map never crossed T_a, A_action says nothing
                    "per_category": per_cat,
                    "objects": [{"category": j.category, "seed": j.seed, "A_action": r["A_action"], "found": r["n_parts_found"],
                                 "true": r["n_parts_true"], "actions": r["n_actions"], "stop": r["stop_reason"]} for j, r in mine]}
@@ -189,7 +190,8 @@ def bench_interaction(split: str, per_category: int, work: Path, out: Path) -> t
         if src.is_file() and not dst.exists():
             shutil.copy(src, dst)
     rows = [("A_action (Fetch executes; mean over categories)", f"{figures['A_action']:.3f}", "0.41 (Where2Act 0.16)", "target >= 0.8"),
-            ("A_action, Where2Act-style labels", f"{figures['A_action_where2act']:.3f}", "0.16", "same network and training"),
+            ("A_action, Where2Act-style labels (actions taken)",
+             f"{figures['A_action_where2act']:.3f} ({figures['where2act']['n_actions']})", "0.16", "same network and training"),
             ("termination_exact (share of objects)", f"{figures['termination_exact']:.3f}", "-", ""),
             ("termination_exact, Where2Act-style labels", f"{figures['termination_exact_where2act']:.3f}", "-", ""),
             ("parts found / parts (rule / where2act)", f"{figures['parts_found_share']:.3f} / {figures['parts_found_share_where2act']:.3f}", "-", ""),
