@@ -120,8 +120,8 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
     t0 = time.perf_counter()
     c0 = exe.scan_object()
     scan_s = time.perf_counter() - t0
-    lo, hi = c0.points.min(0), c0.points.max(0)
-    exe.scale_norm = 1.0 / float(np.max(hi - lo))  # the robot's own normalisation, from its scan
+    T_NS = scan_frame(c0.points)  # the robot's own normalisation, from its scan, kept as the loop masks parts out
+    exe.scale_norm = float(T_NS[0, 0])
 
     if oracle:
         results, extra = _oracle_parts(exe, world, gt, c0, rng, say), {}
@@ -130,7 +130,7 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
             T_a, why = net.T_a
             loop = LoopConfig(selection=SelectionConfig(T_a=T_a))
             say(f"termination: Count(I > {T_a:.2f}) < {loop.selection.T_c}, T_a {why}")
-        results, extra = _network_loop(exe, world, gt, c0, InteractionSystem(net), loop, rng, out, say)
+        results, extra = _network_loop(exe, world, gt, c0, T_NS, InteractionSystem(net), loop, rng, out, say)
         extra["T_a"] = loop.selection.T_a
     if visualizer is not None:
         visualizer.StopRecording()
@@ -273,10 +273,9 @@ def _oracle_parts(exe: Executive, world: World, gt: GroundTruth, c0: Scan, rng, 
     return results
 
 
-def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, system: "InteractionSystem", config: LoopConfig,
-                  rng, out: Path, say) -> tuple[list[dict], dict]:
+def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS: np.ndarray, system: InteractionSystem,
+                  config: LoopConfig, rng, out: Path, say) -> tuple[list[dict], dict]:
     """Select, pull, mask, until Count(I > T_a) < T_c (the paper's loop without segmentation and meshing)."""
-    T_NS = scan_frame(c0.points)  # C0's own frame, kept for the whole run as the loop masks parts out
     sys_context = system.CreateDefaultContext()
     masked = np.zeros(len(c0.points), bool)
     failed: list[np.ndarray] = []

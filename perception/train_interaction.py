@@ -30,6 +30,7 @@ from tqdm import tqdm
 from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
 from perception.interaction_net import InteractionNet, InteractionNetConfig, model_card_markdown
+from perception.interaction_rules import cone_directions
 
 LOSS_WEIGHTS = (1.0, 1.0, 50.0)  # critic, proposal, interactability (the paper)
 N_GUIDE_DIRS = 100  # directions over which the critic's mean is the interactability target
@@ -131,19 +132,7 @@ def to_batch(states: States, idx: np.ndarray) -> dict:
             "weight": torch.from_numpy(states.weight[idx].astype(np.float32))}
 
 
-def guide_directions(best: torch.Tensor, n: int, spread_deg: float, gen: torch.Generator) -> torch.Tensor:
-    """(..., 3) unit directions -> (..., n, 3) uniformly in a cone of ``spread_deg`` around each."""
-    helper = torch.where(best[..., :1].abs() < 0.9, torch.tensor([1.0, 0, 0]), torch.tensor([0, 1.0, 0]))
-    e1 = torch.nn.functional.normalize(torch.cross(best, helper.expand_as(best), dim=-1), dim=-1)
-    e2 = torch.cross(best, e1, dim=-1)
-    shape = best.shape[:-1] + (n,)
-    c = 1 - torch.rand(shape, generator=gen) * (1 - math.cos(math.radians(spread_deg)))
-    phi = torch.rand(shape, generator=gen) * 2 * math.pi
-    s = torch.sqrt(1 - c**2)
-    return c[..., None] * best[..., None, :] + s[..., None] * (phi.cos()[..., None] * e1[..., None, :] + phi.sin()[..., None] * e2[..., None, :])
-
-
-def losses(net: InteractionNet, batch: dict, joint: bool, gen: torch.Generator, map_target: str = "critic") -> dict[str, torch.Tensor]:
+def losses(net: InteractionNet, batch: dict, joint: bool, rng: np.random.Generator, map_target: str = "critic") -> dict[str, torch.Tensor]:
     feats = net.features(batch["xyz"], batch["normals"])
     w = batch["weight"]
     err = (net.score(feats, batch["dirs"]) - batch["scores"]).square()
@@ -156,14 +145,15 @@ def losses(net: InteractionNet, batch: dict, joint: bool, gen: torch.Generator, 
     proposal = net.propose(feats)
     cos = (proposal * best_dir).sum(-1)
     out["proposal"] = (1 - cos)[works].mean() if works.any() else cos.sum() * 0
-    sel = torch.randint(0, feats.shape[1], (feats.shape[0], GUIDE_POINTS), generator=gen)
+    sel = torch.from_numpy(rng.integers(0, feats.shape[1], (feats.shape[0], GUIDE_POINTS)))
     f_sel = torch.gather(feats, 1, sel[..., None].expand(-1, -1, feats.shape[-1]))
     if map_target == "labels":
         target = torch.gather(best_score, 1, sel)
     else:
         with torch.no_grad():  # the critic guides; it is not trained by this term
             d_sel = torch.gather(proposal, 1, sel[..., None].expand(-1, -1, 3))
-            target = net.score(f_sel.detach(), guide_directions(d_sel, N_GUIDE_DIRS, PROPOSAL_SPREAD_DEG, gen)).mean(-1)
+            around = cone_directions(d_sel.reshape(-1, 3).numpy(), N_GUIDE_DIRS, rng, PROPOSAL_SPREAD_DEG)
+            target = net.score(f_sel.detach(), torch.from_numpy(around).float().reshape(*d_sel.shape[:2], N_GUIDE_DIRS, 3)).mean(-1)
     out["interactability"] = torch.nn.functional.mse_loss(net.interactable(f_sel), target)
     return out
 
@@ -224,7 +214,6 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
     rng = np.random.default_rng(config.seed)
-    gen = torch.Generator().manual_seed(config.seed)
     train_files, val_files = split_files(Path(config.data), config.val_share)
     tr = load_states(train_files, config.labels)
     va = load_states(val_files, "rule") if val_files else None  # judged by the rule either way, so the two compare
@@ -253,7 +242,7 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
                            file=sys.stderr, disable=quiet)
                 for s in bar:
                     batch = rotate_about_vertical(to_batch(tr, order[s:s + config.batch]), rng, config.yaw_jitter_deg)
-                    parts = losses(net, batch, phase == "joint", gen, map_target)
+                    parts = losses(net, batch, phase == "joint", rng, map_target)
                     loss = total(parts)
                     opt.zero_grad()
                     loss.backward()

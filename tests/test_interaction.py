@@ -11,7 +11,7 @@ from perception.interaction_data import InteractionDataConfig, object_states
 from perception.interaction_net import InteractionNet
 from perception.interaction_rules import cone_directions, raw_scores
 from perception.systems import InteractionSystem, point_cloud
-from perception.train_interaction import TrainConfig, guide_directions, train
+from perception.train_interaction import TrainConfig, train
 
 
 def test_cone_directions_stay_in_the_cone_per_point():
@@ -57,14 +57,6 @@ def test_backbone_gives_every_point_a_feature_and_ball_query_respects_the_radius
     idx = ball_query(xyz[:, :10], xyz, 0.05, 16)
     d = (torch.gather(xyz, 1, idx.reshape(2, -1, 1).expand(-1, -1, 3)).reshape(2, 10, 16, 3) - xyz[:, :10, None]).norm(dim=-1)
     assert (d <= 0.05 + 1e-6).all()
-
-
-def test_guide_directions_lie_within_the_spread():
-    gen = torch.Generator().manual_seed(0)
-    best = torch.nn.functional.normalize(torch.randn(5, 3), dim=-1)
-    d = guide_directions(best, 100, 10.0, gen)
-    cos = (d * best[:, None]).sum(-1)
-    assert d.shape == (5, 100, 3) and cos.min() > np.cos(np.deg2rad(10.0)) - 1e-5
 
 
 def test_selection_drops_near_failures_and_terminates():
