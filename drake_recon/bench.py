@@ -240,6 +240,77 @@ def label_and_inference_times(nets: dict, split: str, work: Path) -> dict:
                           "where2act: one 1.5 s pull of a free-floating cup simulated in Drake"}
 
 
+PAPER_SEGMENTATION = {"full": (0.957, 0.963, 0.989, 0.990), "wo_motion": (0.951, 0.962, 0.982, 0.988),
+                      "baseline": (0.928, 0.934, 0.963, 0.971)}  # mIoU start/end, A_seg start/end
+SEGMENTATION_TARGETS = (0.97, 0.975, 0.99, 0.99)
+
+
+def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
+    """The segmentation network and both ablations on the same held-out scan pairs, in one run."""
+    from drake_recon.pictures import segmentation_picture
+    from perception.segmentation_data import MotionNoise, SegmentationDataConfig, build_dataset, make_pair
+    from perception.segmentation_net import SegmentationNet
+    from perception.train_segmentation import FIGURES, MODEL_FILES, load_objects, pair_index, score_pairs
+
+    nets = {v: SegmentationNet.load(MODELS_DIR / f) for v, f in MODEL_FILES.items()}  # fail before the minutes of work
+    files = build_dataset(work / "pairs", SegmentationDataConfig(split=split, per_category=per_category, workers=WORKERS))
+    objects = load_objects(files)
+    rng = np.random.default_rng(0)
+    noise = MotionNoise()
+    items = pair_index(objects)
+    pairs = [make_pair(objects[i], j, rng, None, noise) for i, j in items]
+    # The loop's later pairs: C0 already updated after another part of the same object.
+    updated = [(i, j) for i, j in items if len(objects[i]["part"]) > 1]
+    later = [make_pair(objects[i], j, rng, (j + 1) % len(objects[i]["part"]), noise) for i, j in updated]
+    figures: dict = {"n_pairs": len(pairs), "n_objects": len(objects),
+                     "motion_source": f"ground-truth joints placed as the robot's fit places them, with {noise.direction_deg} deg "
+                                      f"and {noise.position} units of error (5x the fit's, bench robot)"}
+    ablations = {}
+    for variant, net in nets.items():
+        rows_v = score_pairs(net, tqdm(pairs, desc=f"bench segmentation ({variant})", unit="pair", file=sys.stderr))
+        per_cat = {}
+        for c in CATEGORIES:
+            rs = [r for (i, _), r in zip(items, rows_v) if objects[i]["category"] == c]
+            if rs:
+                per_cat[c] = {k: _mean([r[k] for r in rs]) for k in FIGURES} | {"n_pairs": len(rs)}
+        summary = {k: _mean([v[k] for v in per_cat.values()]) for k in FIGURES}  # the paper averages over categories
+        summary["infer_s"] = _median([r["infer_s"] for r in rows_v])
+        if variant == "full":
+            figures.update(summary)
+            figures["per_category"] = per_cat
+            if later:
+                rows_l = score_pairs(net, later)
+                figures["updated_c0"] = {k: _mean([r[k] for r in rows_l]) for k in FIGURES} | {"n_pairs": len(later)}
+            for c in per_cat:  # one picture per category: its first pair
+                k = next(n for n, (i, _) in enumerate(items) if objects[i]["category"] == c)
+                p = pairs[k]
+                facing = p.normals0.mean(0) * np.array([1.0, 1.0, 0.0])  # most of a scan faces the first view
+                segmentation_picture(p.xyz0, p.xyz1, net.predict(p), (p.labels0, p.labels1), 0.5 + facing / np.linalg.norm(facing),
+                                     out / f"segmentation_{c}.png",
+                                     f"{c}: part {int(objects[items[k][0]]['part'][items[k][1]])} opened "
+                                     f"(mIoU start {rows_v[k]['mIoU_start']:.3f}, end {rows_v[k]['mIoU_end']:.3f})")
+        else:
+            ablations[variant] = summary | {"per_category": per_cat}
+    figures["ablations"] = ablations
+    names = {"full": "ours", "wo_motion": "without motion", "baseline": "Seg-baseline"}
+    rows = []
+    for variant in nets:
+        v = figures if variant == "full" else ablations[variant]
+        paper = PAPER_SEGMENTATION[variant]
+        rows += [(f"{k} ({names[variant]})", f"{v[k]:.4f}", f"{paper[n]:.3f}", f"target >= {SEGMENTATION_TARGETS[n]}" if variant == "full" else "")
+                 for n, k in enumerate(FIGURES)]
+    rows.append(("infer_s per pair (this CPU; ours / without motion / baseline)",
+                 " / ".join(f"{(figures if v == 'full' else ablations[v])['infer_s']:.3f}" for v in nets), "-", ""))
+    if "updated_c0" in figures:
+        u = figures["updated_c0"]
+        rows.append((f"ours on pairs with C0 updated after another part ({u['n_pairs']}): mIoU start / end, A_seg start / end",
+                     " / ".join(f"{u[k]:.4f}" for k in FIGURES), "-", ""))
+    rows += [(f"{c}: mIoU start / end, A_seg start / end ({v['n_pairs']} pairs)", " / ".join(f"{v[k]:.4f}" for k in FIGURES), "-", "")
+             for c, v in figures["per_category"].items()]
+    rows.append(("motion vector", "ground truth + 5x the fit's error (said in the JSON)", "", ""))
+    return figures, rows
+
+
 def run_jobs(jobs: list[InteractJob], desc: str) -> list[tuple[InteractJob, dict]]:
     """Interaction runs in worker processes, in category then seed order."""
     with multiprocessing.get_context("spawn").Pool(WORKERS) as pool:
@@ -255,7 +326,7 @@ def _median(xs) -> float:
     return float(np.median(xs)) if xs else float("nan")
 
 
-STAGES = {"scan": bench_scan, "robot": bench_robot, "interaction": bench_interaction}
+STAGES = {"scan": bench_scan, "robot": bench_robot, "interaction": bench_interaction, "segmentation": bench_segmentation}
 
 
 def run_bench(stage: str, split: str, per_category: int, out: Path) -> dict:

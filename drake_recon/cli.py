@@ -80,20 +80,33 @@ def cmd_bench(args) -> None:
 
 
 def cmd_data(args) -> None:
-    from perception.interaction_data import InteractionDataConfig, build_dataset
+    out = Path(args.out or f"data/{args.kind}")
+    if args.kind == "interaction":
+        from perception.interaction_data import InteractionDataConfig, build_dataset
 
-    files = build_dataset(Path(args.out), InteractionDataConfig(split=args.split, per_category=args.per_category,
-                                                               masked_states=args.masked_states, where2act_pulls=args.where2act_pulls,
-                                                               workers=args.workers))
-    print(f"{len(files)} objects in {args.out}")
+        config = InteractionDataConfig(split=args.split, per_category=args.per_category, masked_states=args.masked_states,
+                                       where2act_pulls=args.where2act_pulls, workers=args.workers)
+    else:
+        from perception.segmentation_data import SegmentationDataConfig, build_dataset
+
+        config = SegmentationDataConfig(split=args.split, per_category=args.per_category, workers=args.workers)
+    files = build_dataset(out, config)
+    print(f"{len(files)} objects in {out}")
 
 
 def cmd_train(args) -> None:
-    from perception.train_interaction import TrainConfig, train
+    data = args.data or f"data/{args.kind}"
+    if args.kind == "interaction":
+        from perception.train_interaction import TrainConfig, train
 
-    train(TrainConfig(data=args.data, out=args.out, epochs_critic=args.epochs_critic, epochs_joint=args.epochs_joint,
-                      batch=args.batch, labels=args.labels, interactability_target=args.map_target, seed=args.seed),
-          quiet=args.quiet)
+        train(TrainConfig(data=data, out=args.out or str(MODELS_DIR / "interaction.pt"), epochs_critic=args.epochs_critic,
+                          epochs_joint=args.epochs_joint, batch=args.batch or 8, labels=args.labels,
+                          interactability_target=args.map_target, seed=args.seed), quiet=args.quiet)
+    else:
+        from perception.train_segmentation import SegTrainConfig, train
+
+        train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", epochs=args.epochs, batch=args.batch or 4,
+                             seed=args.seed), quiet=args.quiet)
 
 
 def cmd_demo(args) -> None:
@@ -133,32 +146,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_interact)
 
     p = sub.add_parser("bench", help="measure a stage over held-out objects; writes STAGE.json and STAGE.md")
-    p.add_argument("stage", choices=("scan", "robot", "interaction"))
+    p.add_argument("stage", choices=("scan", "robot", "interaction", "segmentation"))
     p.add_argument("--split", choices=("train", "test"), default="test")
     p.add_argument("--per-category", type=int, default=3)
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("data", help="build a network's training data from generated objects (resumable)")
-    p.add_argument("kind", choices=("interaction",))
+    p.add_argument("kind", choices=("interaction", "segmentation"))
     p.add_argument("--split", choices=("train", "test"), default="train")
     p.add_argument("--per-category", type=int, default=40)
-    p.add_argument("--masked-states", type=int, default=2, help="states per object with reconstructed parts masked out")
-    p.add_argument("--where2act-pulls", type=int, default=0, help="per state: pulls executed in Drake for the baseline labels")
+    p.add_argument("--masked-states", type=int, default=2, help="interaction: states per object with reconstructed parts masked out")
+    p.add_argument("--where2act-pulls", type=int, default=0, help="interaction: per state, pulls executed in Drake for the baseline labels")
     p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--out", default="data/interaction")
+    p.add_argument("--out", help="default data/KIND")
     p.set_defaults(func=cmd_data)
 
     p = sub.add_parser("train", help="train a network on its data; weights, loss log and model card go to models/")
-    p.add_argument("kind", choices=("interaction",))
-    p.add_argument("--data", default="data/interaction")
-    p.add_argument("--out", default=str(MODELS_DIR / "interaction.pt"))
-    p.add_argument("--epochs-critic", type=int, default=6, help="phase 1: the critic alone")
-    p.add_argument("--epochs-joint", type=int, default=8, help="phase 2: all decoders under the critic's guidance")
-    p.add_argument("--batch", type=int, default=8)
-    p.add_argument("--labels", choices=("rule", "where2act"), default="rule", help="label source (where2act: the baseline)")
-    p.add_argument("--map-target", choices=("labels", "critic"), default="labels",
+    p.add_argument("kind", choices=("interaction", "segmentation"))
+    p.add_argument("--data", help="default data/KIND")
+    p.add_argument("--out", help="default models/interaction.pt, models/segmentation[_VARIANT].pt")
+    p.add_argument("--batch", type=int, help="default 8 (interaction), 4 (segmentation)")
+    g = p.add_argument_group("interaction")
+    g.add_argument("--epochs-critic", type=int, default=6, help="phase 1: the critic alone")
+    g.add_argument("--epochs-joint", type=int, default=8, help="phase 2: all decoders under the critic's guidance")
+    g.add_argument("--labels", choices=("rule", "where2act"), default="rule", help="label source (where2act: the baseline)")
+    g.add_argument("--map-target", choices=("labels", "critic"), default="labels",
                    help="the interactability map's target with rule labels: the best labelled pull, or the critic's mean (the paper's)")
+    g = p.add_argument_group("segmentation")
+    g.add_argument("--variant", choices=("full", "wo_motion", "baseline"), default="full",
+                   help="the paper's network or one of its two ablations")
+    g.add_argument("--epochs", type=int, default=5)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)

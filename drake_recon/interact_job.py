@@ -33,7 +33,8 @@ from perception.sampling import farthest_point_indices
 from perception.scanning import Scan, Scanner
 from perception.systems import InteractionSystem, point_cloud
 from planning.executive import Executive, PullConfig
-from planning.motion_fit import FittedMotion, axis_errors, fit_motion
+from drake_recon.metrics import axis_errors
+from planning.motion_fit import FittedMotion, fit_motion
 from planning.scene import PlanningScene
 
 MAX_ATTEMPTS = 3  # oracle: actions per part before it is reported as failed

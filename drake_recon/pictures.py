@@ -69,3 +69,30 @@ def interactability_picture(points_norm: np.ndarray, I: np.ndarray, point: np.nd
     fig.suptitle(f"{title}  (arrow: chosen point and pull direction)")
     fig.savefig(out, dpi=110)
     plt.close(fig)
+
+
+SEGMENT_COLORS = np.array([[0.70, 0.70, 0.70], [0.12, 0.47, 0.71], [0.95, 0.45, 0.05]])  # static, moving, revealed interior
+
+
+def segmentation_picture(xyz0: np.ndarray, xyz1: np.ndarray, predicted: tuple, truth: tuple, eye: np.ndarray, out: Path,
+                         title: str = "") -> None:
+    """Both scans coloured by label, prediction beside ground truth (normalised frame; ``eye``: the first view)."""
+    from perception.segmentation_data import END_CLASSES
+
+    fig = plt.figure(figsize=(12, 11))
+    panels = [(xyz0, predicted[0], "C0 predicted"), (xyz0, truth[0], "C0 ground truth"),
+              (xyz1, predicted[1], "C1 predicted"), (xyz1, truth[1], "C1 ground truth")]
+    for k, (p, labels, name) in enumerate(panels):
+        ax = fig.add_subplot(2, 2, k + 1, projection="3d")
+        ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=SEGMENT_COLORS[labels], s=2, depthshade=False, linewidths=0)
+        ax.view_init(elev=25, azim=np.degrees(np.arctan2(eye[1] - 0.5, eye[0] - 0.5)) - 30)
+        ax.set_box_aspect((1, 1, 1))
+        ax.set_xlim(-0.1, 1.1), ax.set_ylim(-0.1, 1.1), ax.set_zlim(-0.1, 1.1)
+        wrong = f", {np.count_nonzero(labels != truth[k // 2])} points differ" if k % 2 == 0 else ""
+        ax.set_title(f"{name}{wrong}")
+    handles = [plt.Line2D([], [], ls="", marker="o", color=c, label=n) for c, n in zip(SEGMENT_COLORS, END_CLASSES)]
+    fig.legend(handles=handles, loc="lower center", ncol=3, frameon=False)
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.04, 1, 0.96))
+    fig.savefig(out, dpi=100)
+    plt.close(fig)

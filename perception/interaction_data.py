@@ -7,29 +7,22 @@ the static body alone, where every label is 0 (what teaches termination). Each s
 4,096 FPS points in the scan's own normalised frame (its bounding box into the unit box,
 as the robot normalises C0), with the noise model on, and K = 10 rule-scored pull
 directions per point; optionally Where2Act-style labels too (pulls executed in Drake at
-sampled points of the same states). One ``.npz`` per object, written atomically, so a killed build
-resumes where it stopped; objects run in parallel worker processes.
+sampled points of the same states). One ``.npz`` per object (``object_datasets``).
 """
 
 from __future__ import annotations
 
 import dataclasses as dc
-import multiprocessing
-import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from drake_recon.config import PAPER
-from drake_recon.objects.categories import CATEGORIES, generate, seeds_of, split_of
-from drake_recon.objects.export import write_object
+from drake_recon.objects.categories import CATEGORIES
 from drake_recon.objects.model import normalisation
-from drake_recon.world import Scenario, build_world
 from perception.interaction_rules import rule_labels, sealable
+from perception.object_datasets import build_per_object, generated
 from perception.sampling import farthest_point_indices
-from perception.scanning import Scanner
 from perception.where2act_labels import Where2ActLabeller
 
 
@@ -52,10 +45,7 @@ def scan_frame(points: np.ndarray) -> np.ndarray:
 def object_states(category: str, seed: int, config: InteractionDataConfig) -> dict[str, np.ndarray]:
     """All labelled states of one generated object, stacked (deterministic in category and seed)."""
     rng = np.random.default_rng([CATEGORIES.index(category), seed, 7])
-    with tempfile.TemporaryDirectory(prefix="interaction_data_") as tmp:
-        gt = write_object(generate(category, seed), Path(tmp), split=split_of(seed))
-        world = build_world(Scenario(object_dir=tmp))
-        scanner = Scanner(world)
+    with generated(category, seed) as (tmp, gt, world, scanner):
         context = world.diagram.CreateDefaultContext()
         c0 = scanner.scan(context, rng)
         moving = [k for k, p in enumerate(gt.parts) if p.joint is not None and not p.behind]
@@ -70,7 +60,7 @@ def object_states(category: str, seed: int, config: InteractionDataConfig) -> di
             revealed[k] = (ck.points[keep], ck.normals[keep], ck.part_ids[keep])
         T_NS = scan_frame(c0.points)
         joints = {k: (gt.parts[k].joint.type, gt.parts[k].joint.origin_world, gt.parts[k].joint.direction_world) for k in moving}
-        labeller = Where2ActLabeller(Path(tmp)) if config.where2act_pulls else None
+        labeller = Where2ActLabeller(tmp) if config.where2act_pulls else None
         out = {key: [] for key in ("xyz", "normals", "part_ids", "dirs", "scores", "w2a_idx", "w2a_dirs", "w2a_success")}
         for masked in masks:
             keep = ~np.isin(c0.part_ids, masked)
@@ -99,26 +89,6 @@ def object_states(category: str, seed: int, config: InteractionDataConfig) -> di
     return arrays
 
 
-def _build_one(job) -> str:
-    category, seed, out, config = job
-    target = Path(out) / f"{category}_{seed}.npz"
-    arrays = object_states(category, seed, config)
-    partial = target.with_name(target.stem + ".part.npz")
-    np.savez_compressed(partial, **arrays)
-    partial.replace(target)
-    return target.name
-
-
 def build_dataset(out: Path, config: InteractionDataConfig) -> list[Path]:
     """Write (or complete) the dataset under ``out``; returns its files."""
-    out.mkdir(parents=True, exist_ok=True)
-    jobs = [(c, s, str(out), config) for c in CATEGORIES for s in seeds_of(config.split, config.per_category)]
-    todo = [j for j in jobs if not (out / f"{j[0]}_{j[1]}.npz").is_file()]
-    if len(todo) < len(jobs):
-        print(f"[data] resuming: {len(jobs) - len(todo)} of {len(jobs)} objects already built in {out}", file=sys.stderr)
-    if todo:
-        with multiprocessing.get_context("spawn").Pool(config.workers) as pool:
-            for _ in tqdm(pool.imap_unordered(_build_one, todo), total=len(todo), desc="interaction data", unit="object",
-                          file=sys.stderr):
-                pass
-    return [out / f"{c}_{s}.npz" for c, s, *_ in jobs]
+    return build_per_object(out, object_states, config, config.split, config.per_category, config.workers, "interaction data")

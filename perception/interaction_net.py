@@ -10,7 +10,6 @@ frame (unit box centred at 0.5) with normals; the network sees xyz - 0.5 and the
 from __future__ import annotations
 
 import dataclasses as dc
-import json
 from pathlib import Path
 
 import numpy as np
@@ -18,11 +17,8 @@ import torch
 from torch import nn
 
 from drake_recon.config import PAPER
-from drake_recon.errors import InputError
 from perception.backbone import BackboneConfig, PointBackbone, mlp
-
-MIN_POINTS = 64  # fewer points give the network nothing to work with
-FRAME_SLACK = 0.25  # normalised points may stand this far outside the unit box (noise, a part opened past the rest box)
+from perception.weights import backbone_config, check_cloud, load_weights, save_weights
 
 
 @dc.dataclass(frozen=True)
@@ -64,7 +60,7 @@ class InteractionNet(nn.Module):
     @torch.no_grad()
     def predict(self, points_norm: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """One cloud (N, 3) in the normalised frame with normals -> I (N,) and directions (N, 3)."""
-        check_cloud(points_norm, normals)
+        check_cloud(points_norm, normals, "interaction network")
         self.eval()
         xyz = torch.tensor(np.asarray(points_norm, np.float32))[None]
         nrm = torch.tensor(np.asarray(normals, np.float32))[None]
@@ -78,41 +74,14 @@ class InteractionNet(nn.Module):
         return (float(calibrated), "calibrated on held-out training objects (model card)") if calibrated else (PAPER.T_a, "the paper's")
 
     def save(self, path: Path, card: dict) -> None:
-        torch.save({"config": dc.asdict(self.config), "state": self.state_dict(), "card": card}, path)
+        save_weights(path, dc.asdict(self.config), self.state_dict(), card)
 
     @staticmethod
     def load(path: Path) -> "InteractionNet":
-        path = Path(path)
-        if not path.is_file():
-            raise InputError(f"no interaction weights at {path}: run `drake-recon train interaction`")
-        blob = torch.load(path, map_location="cpu", weights_only=False)
+        blob = load_weights(path, "drake-recon train interaction")
         cfg = blob["config"]
-        net = InteractionNet(InteractionNetConfig(backbone=BackboneConfig(**{k: tuple(v) if isinstance(v, list) else v
-                                                                            for k, v in cfg["backbone"].items()}),
+        net = InteractionNet(InteractionNetConfig(backbone=backbone_config(cfg["backbone"]),
                                                   critic_width=cfg["critic_width"], head_width=cfg["head_width"]))
         net.load_state_dict(blob["state"])
         net.card = blob.get("card", {})
         return net.eval()
-
-
-def check_cloud(points_norm: np.ndarray, normals: np.ndarray) -> None:
-    """Refuse what the network cannot judge, with the reason, instead of guessing."""
-    p = np.asarray(points_norm)
-    if p.ndim != 2 or p.shape[1] != 3 or np.shape(normals) != p.shape:
-        raise InputError(f"the interaction network takes (N, 3) points and normals, got {p.shape} and {np.shape(normals)}")
-    if len(p) < MIN_POINTS:
-        raise InputError(f"the cloud has {len(p)} points; the interaction network needs at least {MIN_POINTS}")
-    if not (np.isfinite(p).all() and np.isfinite(normals).all()):
-        raise InputError("the cloud has NaN or infinite points or normals")
-    if p.min() < -FRAME_SLACK or p.max() > 1 + FRAME_SLACK:
-        raise InputError(f"the cloud spans {p.min():.2f}..{p.max():.2f}: not in the normalised frame (unit box at 0.5); "
-                         "normalise it first (perception.interaction_data.scan_frame)")
-
-
-def model_card_markdown(card: dict) -> str:
-    lines = [f"# {card['name']}", "", card["summary"], ""]
-    lines += [f"- **{k}**: {v}" for k, v in card["facts"].items()]
-    lines += ["", "## Validation (held-out training objects)", "", "| metric | value |", "|---|---|"]
-    lines += [f"| {k} | {v:.4f} |" for k, v in card["metrics"].items()]
-    lines += ["", "```json", json.dumps(card["config"], indent=1), "```", ""]
-    return "\n".join(lines)

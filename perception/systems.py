@@ -5,10 +5,12 @@ from __future__ import annotations
 import numpy as np
 from pydrake.common.value import AbstractValue, Value
 from pydrake.perception import BaseField, Fields, PointCloud
-from pydrake.systems.framework import LeafSystem, ValueProducer
+from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
 
 from drake_recon.errors import InputError
 from perception.interaction_net import InteractionNet
+from perception.segmentation_data import ScanPair
+from perception.segmentation_net import MOTION_DIM, SegmentationNet
 
 
 class InteractionSystem(LeafSystem):
@@ -32,6 +34,33 @@ class InteractionSystem(LeafSystem):
         if not cloud.has_normals():
             raise InputError("the interaction system needs a point cloud with normals")
         value.set_value(self.net.predict(cloud.xyzs().T, cloud.normals().T))
+
+
+class SegmentationSystem(LeafSystem):
+    """C0 and C1 (point clouds in the normalised frame, with normals) and the motion vector M in;
+    labels of C0 (static / moving) and of C1 (static / moving / revealed interior) out. The
+    network runs once per new input (a cache entry on the three ports)."""
+
+    def __init__(self, net: SegmentationNet):
+        super().__init__()
+        self.net = net
+        self.start = self.DeclareAbstractInputPort("start_cloud", AbstractValue.Make(PointCloud(0)))
+        self.end = self.DeclareAbstractInputPort("end_cloud", AbstractValue.Make(PointCloud(0)))
+        self.motion = self.DeclareVectorInputPort("motion", BasicVector(MOTION_DIM))
+        prediction = self.DeclareCacheEntry(
+            "prediction", ValueProducer(allocate=Value[object]((np.zeros(0, int), np.zeros(0, int))).Clone, calc=self._predict),
+            {self.input_port_ticket(p.get_index()) for p in (self.start, self.end, self.motion)})
+        self.DeclareAbstractOutputPort("start_labels", lambda: Value[object](np.zeros(0, int)),
+                                       lambda c, out: out.set_value(prediction.Eval(c)[0]), {prediction.ticket()})
+        self.DeclareAbstractOutputPort("end_labels", lambda: Value[object](np.zeros(0, int)),
+                                       lambda c, out: out.set_value(prediction.Eval(c)[1]), {prediction.ticket()})
+
+    def _predict(self, context, value) -> None:
+        start, end = self.start.Eval(context), self.end.Eval(context)
+        if not (start.has_normals() and end.has_normals()):
+            raise InputError("the segmentation system needs point clouds with normals")
+        pair = ScanPair(start.xyzs().T, start.normals().T, end.xyzs().T, end.normals().T, np.asarray(self.motion.Eval(context)))
+        value.set_value(self.net.predict(pair))
 
 
 def point_cloud(points: np.ndarray, normals: np.ndarray) -> PointCloud:

@@ -18,7 +18,6 @@ from __future__ import annotations
 import csv
 import dataclasses as dc
 import math
-import platform
 import sys
 import time
 from pathlib import Path
@@ -29,7 +28,9 @@ from tqdm import tqdm
 
 from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
-from perception.interaction_net import InteractionNet, InteractionNetConfig, model_card_markdown
+from perception.interaction_net import InteractionNet, InteractionNetConfig
+from perception.object_datasets import split_files
+from perception.weights import publish, shown, training_time
 from perception.interaction_rules import cone_directions
 
 LOSS_WEIGHTS = (1.0, 1.0, 50.0)  # critic, proposal, interactability (the paper)
@@ -93,22 +94,6 @@ def load_states(files: list[Path], labels: str = "rule") -> States:
     scores[rows, idx.ravel(), 0] = ok.ravel()
     weight[rows, idx.ravel(), 0] = 1
     return States(xyz, normals, dirs, scores, weight)
-
-
-def split_files(data: Path, val_share: float) -> tuple[list[Path], list[Path]]:
-    files = sorted(p for p in data.glob("*.npz") if not p.name.endswith(".part.npz"))
-    if not files:
-        raise InputError(f"no training data in {data}: run `drake-recon data interaction --out {data}`")
-    by_cat: dict[str, list[Path]] = {}
-    for f in files:
-        by_cat.setdefault(f.stem.rsplit("_", 1)[0], []).append(f)
-    train, val = [], []
-    for fs in by_cat.values():
-        fs.sort(key=lambda f: int(f.stem.rsplit("_", 1)[1]))
-        n_val = max(1, round(val_share * len(fs))) if len(fs) > 1 else 0
-        train += fs[:len(fs) - n_val]
-        val += fs[len(fs) - n_val:]
-    return train, val
 
 
 def rotate_about_vertical(batch: dict, rng: np.random.Generator, max_deg: float) -> dict:
@@ -202,19 +187,11 @@ def evaluate(net: InteractionNet, states: States) -> dict[str, float]:
             "T_a_calibrated": float(T_A_GRID[best]), "termination_correct_calibrated": scores[best]}
 
 
-def _shown(path: Path) -> str:
-    """A path as the card shows it: relative to the repository when inside it (cards travel with the weights)."""
-    try:
-        return str(path.resolve().relative_to(MODELS_DIR.parent))
-    except ValueError:
-        return str(path)
-
-
 def train(config: TrainConfig, quiet: bool = False) -> dict:
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
     rng = np.random.default_rng(config.seed)
-    train_files, val_files = split_files(Path(config.data), config.val_share)
+    train_files, val_files = split_files(Path(config.data), config.val_share, "interaction")
     tr = load_states(train_files, config.labels)
     va = load_states(val_files, "rule") if val_files else None  # judged by the rule either way, so the two compare
     say = (lambda *_: None) if quiet else (lambda m: print(f"[train] {m}", file=sys.stderr, flush=True))
@@ -271,20 +248,17 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
                           f"{len(val_files)} held-out training-split objects for validation; `drake-recon data interaction`",
                   "labels": "the paper's rule with the cup's sealability" if config.labels == "rule" else
                             "Where2Act-style: executed pulls of a free-floating cup in Drake, success 0/1",
-                  "command": f"drake-recon train interaction --data {config.data} --labels {config.labels} --out {_shown(out)} "
+                  "command": f"drake-recon train interaction --data {config.data} --labels {config.labels} --out {shown(out)} "
                              f"--epochs-critic {config.epochs_critic} --epochs-joint {config.epochs_joint}",
-                  "training_time": f"{wall / 60:.1f} min on {platform.processor() or platform.machine()} "
-                                   f"({torch.get_num_threads()} threads, CPU)",
+                  "training_time": training_time(wall),
                   "parameters": sum(p.numel() for p in net.parameters()),
                   "loss_weights": "critic 1, proposal 1, interactability 50",
                   "interactability_target": "the critic's mean around the proposal (the paper's)" if map_target == "critic"
                                             else "the best labelled pull at the point",
-                  "log": _shown(log_path)},
+                  "log": shown(log_path)},
         "metrics": metrics,
         "config": {"train": dc.asdict(config), "net": dc.asdict(net.config)},
         "history": history,
     }
-    net.save(out, card)
-    out.with_suffix(".md").write_text(model_card_markdown(card))
-    say(f"saved {out} ({out.stat().st_size / 1e6:.1f} MB) and its model card {out.with_suffix('.md')} after {wall / 60:.1f} min")
+    say(f"{publish(net, out, card)} after {wall / 60:.1f} min")
     return card

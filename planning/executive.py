@@ -14,10 +14,10 @@ import dataclasses as dc
 import numpy as np
 import open3d as o3d
 from pydrake.systems.analysis import Simulator
-from scipy.spatial import cKDTree
 
 from drake_recon.config import PAPER
 from drake_recon.errors import InputError
+from drake_recon.metrics import chamfer
 from drake_recon.robot import ARM_JOINTS, BASE_JOINTS, READY_ARM, TORSO_JOINT, TUCKED_ARM
 from drake_recon.world import World
 from perception.sampling import farthest_point_indices
@@ -426,15 +426,6 @@ class Executive:
             self._step()
         self.q_ref = self.q()
         self.settle(0.2)
-
-
-def chamfer(a: np.ndarray, b: np.ndarray) -> float:
-    """The paper's CD: mean squared nearest-neighbour distance a->b plus b->a."""
-    if len(a) == 0 or len(b) == 0:
-        return np.inf
-    da, _ = cKDTree(b).query(a)
-    db, _ = cKDTree(a).query(b)
-    return float(np.mean(da**2) + np.mean(db**2))
 
 
 def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06) -> np.ndarray:

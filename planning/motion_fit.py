@@ -89,19 +89,3 @@ def _fit_circle(p: np.ndarray) -> FittedMotion | None:
     off = (p - c) @ n
     rms = float(np.sqrt(np.mean(res**2 + off**2)))
     return FittedMotion("revolute", center, axis, float(abs(angles[-1])), rms, float(abs(radius)))
-
-
-def axis_errors(fit_origin, fit_dir, true_origin, true_dir, revolute: bool, scale_norm: float) -> dict:
-    """E_mo^dir = 1 - |cos| (x1e2) with the angle in degrees; E_mo^pos = line-line distance (x1e2, normalised)."""
-    a, b = np.asarray(fit_dir, float), np.asarray(true_dir, float)
-    cos = abs(float(np.dot(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
-    out = {"E_mo_dir": (1 - min(cos, 1.0)) * 100, "angle_deg": float(np.degrees(np.arccos(min(cos, 1.0))))}
-    if revolute:
-        w = np.asarray(fit_origin, float) - np.asarray(true_origin, float)
-        cr = np.cross(a, b)
-        if np.linalg.norm(cr) < 1e-9:
-            dist = np.linalg.norm(np.cross(w, b)) / np.linalg.norm(b)
-        else:
-            dist = abs(np.dot(w, cr)) / np.linalg.norm(cr)
-        out["E_mo_pos"] = float(dist * scale_norm * 100)
-    return out

@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from planning.motion_fit import axis_errors, fit_motion, resample
+from drake_recon.metrics import axis_errors
+from planning.motion_fit import fit_motion, resample
 
 
 def _arc(center, axis, radius, a0, a1, n=300, noise=0.0, seed=0):

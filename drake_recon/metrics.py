@@ -1,0 +1,47 @@
+"""The figures of DESIGN.md section 5, defined once: motion, segmentation and surface errors."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+def chamfer(a: np.ndarray, b: np.ndarray) -> float:
+    """The paper's CD: mean squared nearest-neighbour distance a->b plus b->a."""
+    if len(a) == 0 or len(b) == 0:
+        return np.inf
+    da, _ = cKDTree(b).query(a)
+    db, _ = cKDTree(a).query(b)
+    return float(np.mean(da**2) + np.mean(db**2))
+
+
+def axis_errors(fit_origin, fit_dir, true_origin, true_dir, revolute: bool, scale_norm: float) -> dict:
+    """E_mo^dir = 1 - |cos| (x1e2) with the angle in degrees; E_mo^pos = line-line distance (x1e2, normalised)."""
+    a, b = np.asarray(fit_dir, float), np.asarray(true_dir, float)
+    cos = abs(float(np.dot(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    out = {"E_mo_dir": (1 - min(cos, 1.0)) * 100, "angle_deg": float(np.degrees(np.arccos(min(cos, 1.0))))}
+    if revolute:
+        w = np.asarray(fit_origin, float) - np.asarray(true_origin, float)
+        cr = np.cross(a, b)
+        if np.linalg.norm(cr) < 1e-9:
+            dist = np.linalg.norm(np.cross(w, b)) / np.linalg.norm(b)
+        else:
+            dist = abs(np.dot(w, cr)) / np.linalg.norm(cr)
+        out["E_mo_pos"] = float(dist * scale_norm * 100)
+    return out
+
+
+def segmentation_accuracy(pred: np.ndarray, true: np.ndarray) -> float:
+    """A_seg: correct points over all points."""
+    return float(np.mean(np.asarray(pred) == np.asarray(true)))
+
+
+def mean_iou(pred: np.ndarray, true: np.ndarray, n_classes: int) -> float:
+    """mIoU over the labels present in the prediction or the truth (an absent label is no evidence)."""
+    pred, true = np.asarray(pred), np.asarray(true)
+    ious = []
+    for c in range(n_classes):
+        union = np.count_nonzero((pred == c) | (true == c))
+        if union:
+            ious.append(np.count_nonzero((pred == c) & (true == c)) / union)
+    return float(np.mean(ious))

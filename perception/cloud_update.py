@@ -1,0 +1,67 @@
+"""The loop's update after a part is segmented (the paper's step 9), and the part's merged cloud.
+
+Static cloud: C0 <- (C0 minus P0) plus P1_interior, de-duplicated on a voxel grid where
+C0's own points win (they were seen at rest, the state the model is built in). Part cloud:
+the moving part's points of both states, C1's brought back into the rest pose by the
+inverse of the fitted motion, merged the same way: the completion network's input.
+Everything here is in the world frame (metres), as the robot's scans are.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from perception.segmentation_data import MOVING, REVEALED
+
+VOXEL = 0.005  # m; about the scans' point spacing on a 1 m object at 8,192 points
+
+
+@dc.dataclass
+class Cloud:
+    """Points with normals (world frame)."""
+
+    points: np.ndarray  # (N, 3)
+    normals: np.ndarray  # (N, 3)
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+    def subset(self, mask: np.ndarray) -> "Cloud":
+        return Cloud(self.points[mask], self.normals[mask])
+
+
+def merge(first: Cloud, second: Cloud, voxel: float = VOXEL) -> Cloud:
+    """Both clouds, one point per voxel, the first cloud's point where both have one.
+
+    Open3D's voxel filter averages a voxel's points and normals, which folds the two faces of a
+    thin panel into one; keeping an original point needs only the voxel keys."""
+    points = np.concatenate([first.points, second.points])
+    normals = np.concatenate([first.normals, second.normals])
+    _, keep = np.unique(np.floor(points / voxel).astype(np.int64), axis=0, return_index=True)
+    keep.sort()  # np.unique returns the first index per voxel: the first cloud's point where it has one
+    return Cloud(points[keep], normals[keep])
+
+
+def update_static(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, voxel: float = VOXEL) -> Cloud:
+    """C0 <- (C0 minus P0) plus P1_interior."""
+    return merge(c0.subset(labels0 != MOVING), c1.subset(labels1 == REVEALED), voxel)
+
+
+def undo_motion(cloud: Cloud, joint_type: str, origin: np.ndarray, direction: np.ndarray, amount: float) -> Cloud:
+    """Move points of the opened state back to the rest pose: the fitted motion, inverted."""
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    if joint_type == "prismatic":
+        return Cloud(cloud.points - amount * d, cloud.normals.copy())
+    R = Rotation.from_rotvec(-amount * d).as_matrix()
+    o = np.asarray(origin, float)
+    return Cloud((cloud.points - o) @ R.T + o, cloud.normals @ R.T)
+
+
+def part_cloud(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str, origin: np.ndarray,
+               direction: np.ndarray, amount: float, voxel: float = VOXEL) -> Cloud:
+    """P0 plus P1 brought into the rest pose, de-duplicated."""
+    moved_back = undo_motion(c1.subset(labels1 == MOVING), joint_type, origin, direction, amount)
+    return merge(c0.subset(labels0 == MOVING), moved_back, voxel)

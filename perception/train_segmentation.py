@@ -1,0 +1,204 @@
+"""`drake-recon train segmentation`: the segmentation network or one of its two ablations.
+
+Pairs are composed from the scans of `drake-recon data segmentation` at every step: C0 at
+rest or, for half of them where the object has another part, as the loop holds it after
+that part (its points out, its revealed interior in); 4,096 FPS points per scan. The
+motion vector is the ground-truth joint put where the robot's fit puts it, with the fit's
+error times five (``MotionNoise``): the robot's own fits exist only for the few objects
+`bench robot` runs, too few to train on. Augmentation: a yaw of up to 15 degrees about
+the box's vertical line (both scans and M), a residual misregistration of C1 against C0
+(what ICP leaves of the base's localisation error), and 2 mm point jitter. Cross-entropy
+weighed 0.8 on the start scan and 0.2 on the end scan (the authors' release); Adam with
+weight decay 1e-4, cosine decay.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses as dc
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from drake_recon.config import MODELS_DIR
+from drake_recon.errors import InputError
+from drake_recon.metrics import mean_iou, segmentation_accuracy
+from perception.object_datasets import split_files
+from perception.segmentation_data import END_CLASSES, START_CLASSES, MotionNoise, ScanPair, make_pair
+from perception.segmentation_net import SegmentationNet, SegmentationNetConfig
+from perception.weights import publish, shown, training_time
+
+MODEL_FILES = {"full": "segmentation.pt", "wo_motion": "segmentation_wo_motion.pt", "baseline": "segmentation_baseline.pt"}
+
+
+@dc.dataclass
+class SegTrainConfig:
+    data: str = "data/segmentation"
+    variant: str = "full"
+    out: str = ""  # default: models/ + MODEL_FILES[variant]
+    epochs: int = 5
+    batch: int = 4
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    start_weight: float = 0.8  # the release: 0.8 start + 0.2 end
+    updated_share: float = 0.5  # pairs whose C0 is the loop's update after another part
+    yaw_jitter_deg: float = 15.0
+    misregistration: tuple = (0.004, 0.5)  # normalised units and degrees (sigma) of C1 against C0
+    point_jitter: float = 0.002  # normalised units
+    val_share: float = 0.1
+    seed: int = 0
+    threads: int = 2
+
+    def __post_init__(self):
+        if not self.out:
+            self.out = str(MODELS_DIR / MODEL_FILES.get(self.variant, f"segmentation_{self.variant}.pt"))
+
+
+def load_objects(files: list[Path]) -> list[dict]:
+    objects = []
+    for f in files:
+        with np.load(f) as z:
+            d = {k: z[k] for k in z.files}
+        d["category"] = f.stem.rsplit("_", 1)[0]
+        objects.append(d)
+    return objects
+
+
+def pair_index(objects: list[dict]) -> list[tuple[int, int]]:
+    return [(i, j) for i, d in enumerate(objects) for j in range(len(d["part"]))]
+
+
+def compose(objects: list[dict], item: tuple[int, int], rng: np.random.Generator, updated_share: float) -> ScanPair:
+    i, j = item
+    d = objects[i]
+    others = [u for u in range(len(d["part"])) if u != j]
+    updated = int(rng.choice(others)) if others and rng.random() < updated_share else None
+    return make_pair(d, j, rng, updated)
+
+
+def augment(pair: ScanPair, rng: np.random.Generator, config: SegTrainConfig) -> ScanPair:
+    """Yaw about the box's vertical line on everything; C1 misregistered and both jittered."""
+    c = np.array([0.5, 0.5, 0.5])
+    R = Rotation.from_euler("z", rng.uniform(-config.yaw_jitter_deg, config.yaw_jitter_deg), degrees=True).as_matrix()
+    shift, tilt = config.misregistration
+    R1 = Rotation.from_euler("z", rng.normal(0.0, tilt), degrees=True).as_matrix() @ R
+    t1 = rng.normal(0.0, shift, 3) * np.array([1.0, 1.0, 0.3])  # the base drifts in the plane
+    m = pair.motion.copy()
+    m[1:4] = (m[1:4] - c) @ R.T + c
+    m[4:7] = m[4:7] @ R.T
+    xyz0 = (pair.xyz0 - c) @ R.T + c + rng.normal(0.0, config.point_jitter, pair.xyz0.shape)
+    xyz1 = (pair.xyz1 - c) @ R1.T + c + t1 + rng.normal(0.0, config.point_jitter, pair.xyz1.shape)
+    return dc.replace(pair, xyz0=xyz0.astype(np.float32), normals0=(pair.normals0 @ R.T).astype(np.float32),
+                      xyz1=xyz1.astype(np.float32), normals1=(pair.normals1 @ R1.T).astype(np.float32), motion=m.astype(np.float32))
+
+
+def to_batch(pairs: list[ScanPair]) -> dict[str, torch.Tensor]:
+    return {k: torch.from_numpy(np.stack([getattr(p, k) for p in pairs]))
+            for k in ("xyz0", "normals0", "xyz1", "normals1", "motion", "labels0", "labels1")}
+
+
+def loss_of(net: SegmentationNet, batch: dict, start_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
+    l0, l1 = net(batch["xyz0"], batch["normals0"], batch["xyz1"], batch["normals1"], batch["motion"])
+    ce0 = torch.nn.functional.cross_entropy(l0.reshape(-1, l0.shape[-1]), batch["labels0"].reshape(-1))
+    ce1 = torch.nn.functional.cross_entropy(l1.reshape(-1, l1.shape[-1]), batch["labels1"].reshape(-1))
+    return start_weight * ce0 + (1 - start_weight) * ce1, {"ce_start": ce0.item(), "ce_end": ce1.item()}
+
+
+def score_pairs(net: SegmentationNet, pairs: list[ScanPair]) -> list[dict]:
+    """The four figures of each pair, and its inference time."""
+    rows = []
+    for p in pairs:
+        t = time.perf_counter()
+        y0, y1 = net.predict(p)
+        rows.append({"mIoU_start": mean_iou(y0, p.labels0, len(START_CLASSES)), "mIoU_end": mean_iou(y1, p.labels1, len(END_CLASSES)),
+                     "A_seg_start": segmentation_accuracy(y0, p.labels0), "A_seg_end": segmentation_accuracy(y1, p.labels1),
+                     "infer_s": time.perf_counter() - t})
+    return rows
+
+
+FIGURES = ("mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end")
+
+
+def validation_pairs(objects: list[dict], seed: int = 1) -> list[ScanPair]:
+    """Fixed pairs of the held-out objects: C0 at rest, the motion with the training noise."""
+    rng = np.random.default_rng(seed)
+    return [make_pair(objects[i], j, rng, None, MotionNoise()) for i, j in pair_index(objects)]
+
+
+def train(config: SegTrainConfig, quiet: bool = False) -> dict:
+    torch.manual_seed(config.seed)
+    torch.set_num_threads(config.threads)
+    rng = np.random.default_rng(config.seed)
+    train_files, val_files = split_files(Path(config.data), config.val_share, "segmentation")
+    objects = load_objects(train_files)
+    items = pair_index(objects)
+    if not items:
+        raise InputError(f"no movable part in the training data of {config.data}")
+    val = validation_pairs(load_objects(val_files)) if val_files else []
+    say = (lambda *_: None) if quiet else (lambda m: print(f"[train] {m}", file=sys.stderr, flush=True))
+    say(f"segmentation ({config.variant}): {len(items)} training pairs from {len(objects)} objects, {len(val)} validation pairs")
+    net = SegmentationNet(SegmentationNetConfig(variant=config.variant))
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(config.epochs * math.ceil(len(items) / config.batch), 1))
+    out = Path(config.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    log_path = out.with_suffix(".csv")
+    t0 = time.perf_counter()
+    history = []
+    with open(log_path, "w", newline="") as fh:
+        log = csv.writer(fh)
+        log.writerow(["epoch", "step", "ce_start", "ce_end", "total", "wall_s"])
+        step = 0
+        for epoch in range(config.epochs):
+            order = rng.permutation(len(items))
+            bar = tqdm(range(0, len(order), config.batch), desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch",
+                       file=sys.stderr, disable=quiet)
+            for s in bar:
+                pairs = [augment(compose(objects, items[k], rng, config.updated_share), rng, config) for k in order[s:s + config.batch]]
+                loss, parts = loss_of(net, to_batch(pairs), config.start_weight)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                decay.step()
+                step += 1
+                log.writerow([epoch, step, f"{parts['ce_start']:.5f}", f"{parts['ce_end']:.5f}", f"{loss.item():.5f}",
+                              f"{time.perf_counter() - t0:.1f}"])
+                bar.set_postfix({k: f"{v:.4f}" for k, v in parts.items()})
+            fh.flush()
+            if val:
+                rows = score_pairs(net, val)
+                m = {k: float(np.mean([r[k] for r in rows])) for k in FIGURES}
+                history.append({"epoch": epoch, **m})
+                say(f"epoch {epoch + 1}: " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))
+    wall = time.perf_counter() - t0
+    metrics = {k: v for k, v in (history[-1] if history else {}).items() if k != "epoch"}
+    names = {"full": "joint encoding of both scans with the motion vector (the paper's)",
+             "wo_motion": "ablation: without the motion vector", "baseline": "ablation (Seg-baseline): each scan encoded on its own"}
+    card = {
+        "name": f"Segmentation network ({config.variant})",
+        "summary": f"PointNeXt-style backbone (shared with the interaction network, plain PyTorch, CPU), {names[config.variant]}; "
+                   "labels C0 static/moving and C1 static/moving/revealed interior, trained on noisy scan pairs of the "
+                   "project's generated objects.",
+        "facts": {"data": f"{len(items)} pairs of {len(train_files)} training objects (C0 at rest or updated after another part), "
+                          f"{len(val)} pairs of {len(val_files)} held-out training-split objects for validation; "
+                          "`drake-recon data segmentation`",
+                  "motion": "ground-truth joints placed as the robot's fit places them, with 5x the fit's error "
+                            f"({MotionNoise().direction_deg} deg, {MotionNoise().position} units)",
+                  "command": f"drake-recon train segmentation --variant {config.variant} --data {config.data} "
+                             f"--out {shown(out)} --epochs {config.epochs}",
+                  "training_time": training_time(wall),
+                  "parameters": sum(p.numel() for p in net.parameters()),
+                  "loss": f"cross-entropy, {config.start_weight} start + {1 - config.start_weight:.1f} end",
+                  "log": shown(log_path)},
+        "metrics": metrics,
+        "config": {"train": dc.asdict(config), "net": dc.asdict(net.config)},
+        "history": history,
+    }
+    say(f"{publish(net, out, card)} after {wall / 60:.1f} min")
+    return card

@@ -1,0 +1,168 @@
+"""Segmentation: ground-truth pairs, the network and its ablations, the LeafSystem, the update."""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from drake_recon.cli import main
+from drake_recon.config import MODELS_DIR
+from drake_recon.errors import InputError
+from drake_recon.metrics import mean_iou, segmentation_accuracy
+from perception.cloud_update import Cloud, merge, part_cloud, undo_motion, update_static
+from perception.segmentation_data import MOVING, REVEALED, STATIC, SegmentationDataConfig, make_pair, object_pairs
+from perception.segmentation_net import VARIANTS, SegmentationNet, SegmentationNetConfig
+from perception.systems import SegmentationSystem, point_cloud
+from perception.train_segmentation import MODEL_FILES, SegTrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def pairs_data():
+    return object_pairs("storage", 3, SegmentationDataConfig())  # a drawer and a door
+
+
+def test_labels_follow_part_ids_and_interior_flags(pairs_data):
+    d = pairs_data
+    assert list(d["joint_type"]) == ["prismatic", "revolute"]
+    for j, part in enumerate(d["part"]):
+        pair = make_pair(d, j, np.random.default_rng(0), noise=None)
+        assert pair.xyz0.shape == pair.xyz1.shape == (4096, 3)
+        assert set(np.unique(pair.labels0)) == {STATIC, MOVING}
+        assert (pair.labels1 == REVEALED).sum() > (5 if j == 0 else 500), "opening a part must reveal some interior"
+        # The exact motion: the type flag and the axis direction as ground truth has them.
+        T = d["T_NS"]
+        true_dir = T[:3, :3] @ d["joint_direction"][j]
+        assert pair.motion[0] == (1.0 if d["joint_type"][j] == "revolute" else 0.0)
+        assert np.allclose(pair.motion[4:], true_dir / np.linalg.norm(true_dir), atol=1e-6)
+
+
+def test_interior_already_in_the_updated_start_scan_is_not_new(pairs_data):
+    d = pairs_data
+    rest = make_pair(d, 1, np.random.default_rng(0), None)
+    # C0 updated with the door's own opening: the door's points are gone, and what the
+    # same opening reveals is already in C0, so (almost) nothing is new.
+    again = make_pair(d, 1, np.random.default_rng(0), updated_with=1)
+    assert (again.labels0 == MOVING).sum() == 0
+    assert (again.labels1 == REVEALED).sum() < 0.05 * (rest.labels1 == REVEALED).sum()
+
+
+def test_motion_noise_matches_its_configuration(pairs_data):
+    rng = np.random.default_rng(1)
+    T = pairs_data["T_NS"]
+    true_dir = T[:3, :3] @ pairs_data["joint_direction"][1]
+    true_dir /= np.linalg.norm(true_dir)
+    angles = [np.degrees(np.arccos(np.clip(make_pair(pairs_data, 1, rng).motion[4:] @ true_dir, -1, 1))) for _ in range(40)]
+    assert 0.5 < np.mean(angles) < 4.0  # the default 2-degree sigma
+
+
+def test_metrics_on_hand_made_labels():
+    true = np.array([0, 0, 1, 1, 2, 2])
+    pred = np.array([0, 1, 1, 1, 2, 0])
+    assert segmentation_accuracy(pred, true) == pytest.approx(4 / 6)
+    assert mean_iou(pred, true, 3) == pytest.approx(np.mean([1 / 3, 2 / 3, 1 / 2]))
+    assert mean_iou(np.zeros(4, int), np.zeros(4, int), 3) == 1.0  # absent labels do not count
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_every_variant_labels_both_scans(pairs_data, variant):
+    net = SegmentationNet(SegmentationNetConfig(variant=variant))
+    y0, y1 = net.predict(make_pair(pairs_data, 0, np.random.default_rng(0)))
+    assert y0.shape == y1.shape == (4096,)
+    assert y0.max() <= 1 and y1.max() <= 2
+
+
+def test_motion_changes_the_full_models_output_only(pairs_data):
+    pair = make_pair(pairs_data, 0, np.random.default_rng(0))
+    import dataclasses as dc
+    import torch
+
+    torch.manual_seed(0)
+    other = dc.replace(pair, motion=np.array([1.0, 0, 0, 0, 0, 0, 1], np.float32))
+    for variant, differs in (("full", True), ("wo_motion", False)):
+        net = SegmentationNet(SegmentationNetConfig(variant=variant)).eval()
+        t = [torch.tensor(a)[None] for a in (pair.xyz0, pair.normals0, pair.xyz1, pair.normals1)]
+        a = net(*t, torch.tensor(pair.motion)[None])[0]
+        b = net(*t, torch.tensor(other.motion)[None])[0]
+        assert (not torch.allclose(a, b)) == differs
+
+
+@pytest.fixture(scope="module")
+def tiny_segmentation(tmp_path_factory):
+    data = tmp_path_factory.mktemp("segdata")
+    for seed in (3, 4):  # two objects: one trains, one validates
+        np.savez_compressed(data / f"storage_{seed}.npz", **object_pairs("storage", seed, SegmentationDataConfig()))
+    out = tmp_path_factory.mktemp("segmodel") / "seg.pt"
+    card = train(SegTrainConfig(data=str(data), out=str(out), epochs=1, batch=2, threads=1), quiet=True)
+    return out, card
+
+
+def test_tiny_training_writes_weights_log_and_card(tiny_segmentation):
+    out, card = tiny_segmentation
+    assert out.is_file() and out.with_suffix(".csv").is_file() and out.with_suffix(".md").is_file()
+    assert set(card["metrics"]) == {"mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end"}
+    assert 0 <= card["metrics"]["A_seg_start"] <= 1
+    assert SegmentationNet.load(out).card["facts"]["data"].startswith("2 pairs of 1 training objects")
+
+
+def test_leaf_system_matches_predict(tiny_segmentation, pairs_data):
+    net = SegmentationNet.load(tiny_segmentation[0])
+    system = SegmentationSystem(net)
+    context = system.CreateDefaultContext()
+    pair = make_pair(pairs_data, 1, np.random.default_rng(0))
+    system.GetInputPort("start_cloud").FixValue(context, point_cloud(pair.xyz0, pair.normals0))
+    system.GetInputPort("end_cloud").FixValue(context, point_cloud(pair.xyz1, pair.normals1))
+    system.GetInputPort("motion").FixValue(context, pair.motion.astype(float))
+    y0 = system.GetOutputPort("start_labels").Eval(context)
+    y1 = system.GetOutputPort("end_labels").Eval(context)
+    p0, p1 = net.predict(pair)
+    assert np.array_equal(y0, p0) and np.array_equal(y1, p1)
+
+
+def test_bad_input_is_refused(tiny_segmentation, pairs_data, tmp_path, capsys):
+    import dataclasses as dc
+
+    net = SegmentationNet.load(tiny_segmentation[0])
+    pair = make_pair(pairs_data, 0, np.random.default_rng(0))
+    with pytest.raises(InputError, match="at least"):
+        net.predict(dc.replace(pair, xyz1=pair.xyz1[:10], normals1=pair.normals1[:10]))
+    with pytest.raises(InputError, match="motion vector"):
+        net.predict(dc.replace(pair, motion=np.zeros(6, np.float32)))
+    with pytest.raises(InputError, match="unknown segmentation variant"):
+        SegmentationNet(SegmentationNetConfig(variant="nope"))
+    assert main(["train", "segmentation", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "m.pt")]) == 2
+    assert "drake-recon data segmentation" in capsys.readouterr().err
+    with pytest.raises(InputError, match="train segmentation"):
+        SegmentationNet.load(tmp_path / "absent.pt")
+
+
+def test_undo_motion_inverts_a_door_swing_and_a_drawer_pull():
+    rng = np.random.default_rng(0)
+    rest = Cloud(rng.random((100, 3)), np.tile([1.0, 0, 0], (100, 1)))
+    origin, axis, angle = np.array([0.2, 0.1, 0.0]), np.array([0, 0, 1.0]), 0.7
+    R = Rotation.from_rotvec(angle * axis).as_matrix()
+    opened = Cloud((rest.points - origin) @ R.T + origin, rest.normals @ R.T)
+    back = undo_motion(opened, "revolute", origin, axis, angle)
+    assert np.allclose(back.points, rest.points) and np.allclose(back.normals, rest.normals)
+    pulled = Cloud(rest.points + 0.3 * np.array([1.0, 0, 0]), rest.normals)
+    assert np.allclose(undo_motion(pulled, "prismatic", origin, [2.0, 0, 0], 0.3).points, rest.points)
+
+
+def test_update_removes_the_part_adds_the_revealed_interior_and_deduplicates():
+    c0 = Cloud(np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]]), np.tile([0, 0, 1.0], (3, 1)))
+    c1 = Cloud(np.array([[0.001, 0, 0], [5.0, 0, 0], [3.0, 0, 0]]), np.tile([0, 1.0, 0], (3, 1)))
+    new = update_static(c0, np.array([STATIC, MOVING, STATIC]), c1, np.array([REVEALED, MOVING, REVEALED]))
+    assert sorted(new.points[:, 0].tolist()) == [0.0, 2.0, 3.0]  # the duplicate at 0 kept C0's point
+    assert np.allclose(new.normals[new.points[:, 0] == 0.0], [0, 0, 1])
+    merged = merge(c0, c0)
+    assert len(merged) == 3
+    part = part_cloud(c0, np.array([STATIC, MOVING, STATIC]), c1, np.array([STATIC, MOVING, STATIC]), "prismatic",
+                      np.zeros(3), [1.0, 0, 0], 4.0)
+    assert sorted(part.points[:, 0].tolist()) == [1.0]  # C1's drawer point moved back onto C0's
+
+
+@pytest.mark.parametrize("variant", list(MODEL_FILES))
+def test_shipped_weights_load_with_their_card(variant):
+    net = SegmentationNet.load(MODELS_DIR / MODEL_FILES[variant])
+    assert net.config.variant == variant
+    assert (MODELS_DIR / MODEL_FILES[variant]).with_suffix(".md").is_file()
+    if variant == "full":
+        assert net.card["metrics"]["A_seg_start"] > 0.9 and net.card["metrics"]["mIoU_end"] > 0.8
