@@ -86,10 +86,14 @@ def cmd_data(args) -> None:
 
         config = InteractionDataConfig(split=args.split, per_category=args.per_category, masked_states=args.masked_states,
                                        where2act_pulls=args.where2act_pulls, workers=args.workers)
-    else:
+    elif args.kind == "segmentation":
         from perception.segmentation_data import SegmentationDataConfig, build_dataset
 
         config = SegmentationDataConfig(split=args.split, per_category=args.per_category, workers=args.workers)
+    else:
+        from perception.completion_data import CompletionDataConfig, build_dataset
+
+        config = CompletionDataConfig(split=args.split, per_category=args.per_category, workers=args.workers)
     files = build_dataset(out, config)
     print(f"{len(files)} objects in {out}")
 
@@ -102,11 +106,16 @@ def cmd_train(args) -> None:
         train(TrainConfig(data=data, out=args.out or str(MODELS_DIR / "interaction.pt"), epochs_critic=args.epochs_critic,
                           epochs_joint=args.epochs_joint, batch=args.batch or 8, labels=args.labels,
                           interactability_target=args.map_target, seed=args.seed), quiet=args.quiet)
-    else:
+    elif args.kind == "segmentation":
         from perception.train_segmentation import SegTrainConfig, train
 
-        train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", epochs=args.epochs, batch=args.batch or 4,
+        train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", epochs=args.epochs or 15, batch=args.batch or 4,
                              seed=args.seed), quiet=args.quiet)
+    else:
+        from perception.train_completion import CompletionTrainConfig, train
+
+        train(CompletionTrainConfig(data=data, pairs=args.pairs, out=args.out or str(MODELS_DIR / "completion.pt"),
+                                    epochs=args.epochs or 12, batch=args.batch or 8, seed=args.seed), quiet=args.quiet)
 
 
 def cmd_demo(args) -> None:
@@ -153,7 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("data", help="build a network's training data from generated objects (resumable)")
-    p.add_argument("kind", choices=("interaction", "segmentation"))
+    p.add_argument("kind", choices=("interaction", "segmentation", "completion"),
+                   help="completion: the parts' true surfaces; its partial clouds come from the segmentation data")
     p.add_argument("--split", choices=("train", "test"), default="train")
     p.add_argument("--per-category", type=int, default=40)
     p.add_argument("--masked-states", type=int, default=2, help="interaction: states per object with reconstructed parts masked out")
@@ -163,10 +173,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_data)
 
     p = sub.add_parser("train", help="train a network on its data; weights, loss log and model card go to models/")
-    p.add_argument("kind", choices=("interaction", "segmentation"))
+    p.add_argument("kind", choices=("interaction", "segmentation", "completion"))
     p.add_argument("--data", help="default data/KIND")
-    p.add_argument("--out", help="default models/interaction.pt, models/segmentation[_VARIANT].pt")
-    p.add_argument("--batch", type=int, help="default 8 (interaction), 4 (segmentation)")
+    p.add_argument("--out", help="default models/KIND.pt (segmentation ablations: models/segmentation_VARIANT.pt)")
+    p.add_argument("--batch", type=int, help="default 8 (interaction, completion), 4 (segmentation)")
+    p.add_argument("--epochs", type=int, help="segmentation and completion: default 15 and 12")
     g = p.add_argument_group("interaction")
     g.add_argument("--epochs-critic", type=int, default=6, help="phase 1: the critic alone")
     g.add_argument("--epochs-joint", type=int, default=8, help="phase 2: all decoders under the critic's guidance")
@@ -176,7 +187,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("segmentation")
     g.add_argument("--variant", choices=("full", "wo_motion", "baseline"), default="full",
                    help="the paper's network or one of its two ablations")
-    g.add_argument("--epochs", type=int, default=5)
+    g = p.add_argument_group("completion")
+    g.add_argument("--pairs", default="data/segmentation", help="the scan pairs the partial clouds are cut from")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 
 def chamfer(a: np.ndarray, b: np.ndarray) -> float:
@@ -13,6 +15,15 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     da, _ = cKDTree(b).query(a)
     db, _ = cKDTree(a).query(b)
     return float(np.mean(da**2) + np.mean(db**2))
+
+
+def emd(a: np.ndarray, b: np.ndarray) -> float:
+    """EMD: mean distance under the optimal one-to-one matching of two equal-size samples (exact)."""
+    if len(a) != len(b):
+        raise ValueError(f"EMD needs samples of equal size, got {len(a)} and {len(b)}")
+    D = cdist(a, b)
+    rows, cols = linear_sum_assignment(D)
+    return float(D[rows, cols].mean())
 
 
 def axis_errors(fit_origin, fit_dir, true_origin, true_dir, revolute: bool, scale_norm: float) -> dict:

@@ -145,12 +145,17 @@ class PointBackbone(nn.Module):
         self.ups = nn.ModuleList(ups)
         self.head = nn.Linear(c_coarse, c.out_channels)
 
-    def forward(self, xyz: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+    def encode(self, xyz: torch.Tensor, feats: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """The way down only: (points, features) of every stage, finest first."""
         f = self.stem(feats)
         levels = []
         for stage in self.stages:
             xyz, f = stage(xyz, f)
             levels.append((xyz, f))
+        return levels
+
+    def forward(self, xyz: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+        levels = self.encode(xyz, feats)
         x_c, f_c = levels[-1]
         for up, (x_f, f_f) in zip(self.ups, reversed(levels[:-1])):
             f_c = up(x_f, x_c, f_f, f_c)

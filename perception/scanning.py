@@ -23,6 +23,9 @@ from drake_recon.world import World
 from perception.sampling import farthest_point_indices
 
 MIN_POINTS = 200  # a fused scan with fewer valid points is reported as empty
+SIDE_NEIGHBOURS = 16  # dome points per scan point checked for a view from the point's side
+SAME_SIDE = 0.2  # cosine between a point's normal and a dome view direction: that view saw this face
+SAME_FACE = 0.004  # m; a dome point this close lies on the same face (the thinnest wall is 8 mm)
 
 
 @dc.dataclass
@@ -100,7 +103,7 @@ class Scanner:
         self.config = config or world.scenario.scan
         K = world.camera.default_depth_render_camera().core().intrinsics()
         self._K = np.array([[K.focal_x(), K.center_x()], [K.focal_y(), K.center_y()]])
-        self._dome: list[cKDTree | None] | None = dome
+        self._dome: list[tuple[cKDTree, np.ndarray] | None] | None = dome
 
     # --- rendering -------------------------------------------------------------------
     def render(self, context, X_WC: np.ndarray | None, rng: np.random.Generator | None) -> View:
@@ -193,7 +196,7 @@ class Scanner:
         if len(pts) < MIN_POINTS:
             raise InputError(f"empty scan: only {len(pts)} valid points in three views")
         idx = farthest_point_indices(pts, n_points, rng)
-        interior = self.interior_flags(context, clean[idx], ids[idx])
+        interior = self.interior_flags(context, clean[idx], ids[idx], nrm[idx])
         return Scan(points=pts[idx].astype(np.float32), normals=nrm[idx].astype(np.float32), part_ids=ids[idx].astype(np.int16),
                     interior=interior, camera_poses=np.stack([v.X_WC for v in views]), T_NW=np.asarray(self.world.gt.T_NW),
                     part_names=[p.name for p in self.world.gt.parts], joint_positions=self.world.joint_positions(context))
@@ -213,34 +216,45 @@ class Scanner:
         views.append(look_at(center + np.array([0.01, 0.0, dist]), center))
         return views
 
-    def prepare_ground_truth(self) -> list[cKDTree | None]:
-        """Per part, a KD-tree of rest-visible surface points in the part's link frame (built once)."""
+    def prepare_ground_truth(self) -> list[tuple[cKDTree, np.ndarray] | None]:
+        """Per part, rest-visible surface points in the part's link frame (a KD-tree) and the unit
+        direction from each toward the dome camera that saw it (built once)."""
         if self._dome is None:
             context = self.world.diagram.CreateDefaultContext()  # every joint at 0: all parts closed
             poses = self.world.link_poses(context)
-            per_part: list[list[np.ndarray]] = [[] for _ in poses]
+            per_part: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in poses]
             for X in self.dome_views():
                 view = self.render(context, X, rng=None)
                 for k in np.unique(view.part_ids):
                     X_LW = np.linalg.inv(poses[k])
                     p = view.clean[view.part_ids == k]
-                    per_part[k].append(p @ X_LW[:3, :3].T + X_LW[:3, 3])
-            self._dome = [cKDTree(np.concatenate(p)) if p else None for p in per_part]
+                    toward = X[:3, 3] - p
+                    toward /= np.linalg.norm(toward, axis=1, keepdims=True)
+                    per_part[k].append((p @ X_LW[:3, :3].T + X_LW[:3, 3], toward @ X_LW[:3, :3].T))
+            self._dome = [(cKDTree(np.concatenate([a for a, _ in v])), np.concatenate([b for _, b in v] + [np.zeros((1, 3))]))
+                          if v else None for v in per_part]
         return self._dome
 
-    def interior_flags(self, context, clean_points: np.ndarray, part_ids: np.ndarray) -> np.ndarray:
-        trees = self.prepare_ground_truth()
+    def interior_flags(self, context, clean_points: np.ndarray, part_ids: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        """True where no dome camera sees the point's surface from the side its normal faces: the
+        inner face of a wall thinner than the tolerance is interior though its outer face is near."""
+        dome = self.prepare_ground_truth()
         poses = self.world.link_poses(context)
         flags = np.zeros(len(clean_points), bool)
         for k in np.unique(part_ids):
             sel = part_ids == k
-            X_LW = np.linalg.inv(poses[k])
-            local = clean_points[sel] @ X_LW[:3, :3].T + X_LW[:3, 3]
-            if trees[k] is None:
+            if dome[k] is None:
                 flags[sel] = True
                 continue
-            d, _ = trees[k].query(local, distance_upper_bound=self.config.interior_tolerance)
-            flags[sel] = ~np.isfinite(d)
+            tree, toward = dome[k]
+            X_LW = np.linalg.inv(poses[k])
+            local = clean_points[sel] @ X_LW[:3, :3].T + X_LW[:3, 3]
+            n = normals[sel] @ X_LW[:3, :3].T
+            d, idx = tree.query(local, k=SIDE_NEIGHBOURS, distance_upper_bound=self.config.interior_tolerance)
+            cos = np.einsum("ik,ijk->ij", n, toward[idx])  # a missing neighbour has index n: toward's zero row
+            # Seen from its side, or on a seen face itself (closer than any wall is thin; the
+            # estimated normal is unreliable at edges).
+            flags[sel] = ~(((cos > SAME_SIDE) & np.isfinite(d)).any(1) | (d[:, 0] < SAME_FACE))
         return flags
 
 

@@ -101,7 +101,7 @@ def build_dataset(out: Path, config: SegmentationDataConfig) -> list[Path]:
     return build_per_object(out, object_pairs, config, config.split, config.per_category, config.workers, "segmentation data")
 
 
-def _noisy_axis(direction: np.ndarray, rng: np.random.Generator, sigma_deg: float) -> np.ndarray:
+def noisy_axis(direction: np.ndarray, rng: np.random.Generator, sigma_deg: float) -> np.ndarray:
     """The direction turned by a Gaussian angle about a random perpendicular axis."""
     perp = np.cross(direction, rng.normal(size=3))
     perp /= np.linalg.norm(perp)
@@ -121,7 +121,7 @@ def training_motion(d, j: int, contact_world: np.ndarray, rng: np.random.Generat
         origin = origin + direction * np.dot(contact - origin, direction)
     else:  # the line through the contact
         origin = contact
-    direction = _noisy_axis(direction, rng, noise.direction_deg)
+    direction = noisy_axis(direction, rng, noise.direction_deg)
     origin = origin + rng.normal(0.0, noise.position, 3)
     return motion_vector(kind, origin, direction)
 

@@ -1,0 +1,142 @@
+"""The completion network (the paper's step 8): a SeedFormer-style completion of one part's cloud.
+
+SeedFormer (Zhou et al. 2022), as the paper adapts it: the shared point backbone encodes
+the partial cloud (2,048 points, the part's frame: bounding-box centre at 0, diagonal 1)
+down to patch features and a global feature, to which the 7-d motion vector is appended
+(all zeros for the static body); a seed generator turns every patch into seeds with
+features; the seeds and the input, farthest-point sampled together, are the coarse cloud,
+which upsampling transformer layers (attention over each point's k nearest neighbours,
+guided by the seed features interpolated at the point) split into a denser cloud. A
+Chamfer loss at every stage.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from perception.backbone import BackboneConfig, PointBackbone, fps_indices, gather, mlp
+from perception.weights import backbone_config, load_weights, save_weights
+
+MOTION_DIM = 7
+
+
+@dc.dataclass(frozen=True)
+class CompletionNetConfig:
+    backbone: BackboneConfig = BackboneConfig(in_channels=3, radius=0.05)  # xyz alone; the part frame's diagonal is 1
+    n_input: int = 2048
+    seeds_per_patch: int = 4  # 128 patches -> 512 seeds
+    n_coarse: int = 512
+    # 512 -> 512 -> 1,024 -> 4,096 points; attention runs on the parents, so the dense last
+    # split is cheap (the release: 1,024 seeds, factors 1-2-2, widths 128; 4x the time here)
+    up_factors: tuple = (1, 2, 4)
+    width: int = 64  # seed and point features
+    k: int = 16  # neighbours of the upsampling attention (the release: 20)
+
+
+def knn(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
+    return torch.topk(torch.cdist(query, points), min(k, points.shape[1]), dim=-1, largest=False)[1]
+
+
+def interpolate(xyz: torch.Tensor, src_xyz: torch.Tensor, src_f: torch.Tensor) -> torch.Tensor:
+    """Features at ``xyz`` by inverse-distance weighting of the 3 nearest source points."""
+    d, idx = torch.topk(torch.cdist(xyz, src_xyz), 3, dim=-1, largest=False)
+    w = 1.0 / (d + 1e-8)
+    w = w / w.sum(-1, keepdim=True)
+    return (gather(src_f, idx) * w.unsqueeze(-1)).sum(2)
+
+
+class SeedGenerator(nn.Module):
+    """Patch features + the global feature -> seeds (points near their patch) with features."""
+
+    def __init__(self, c_patch: int, c_global: int, width: int, per_patch: int):
+        super().__init__()
+        self.per_patch, self.width = per_patch, width
+        self.expand = nn.Sequential(mlp([c_patch + c_global, 2 * width]), nn.Linear(2 * width, per_patch * width))
+        self.refine = mlp([width + c_global, width, width])
+        self.offset = nn.Sequential(mlp([width, 64]), nn.Linear(64, 3))
+
+    def forward(self, patch_xyz, patch_f, g):
+        B, P, _ = patch_xyz.shape
+        h = self.expand(torch.cat([patch_f, g[:, None].expand(-1, P, -1)], -1)).reshape(B, P * self.per_patch, self.width)
+        h = self.refine(torch.cat([h, g[:, None].expand(-1, h.shape[1], -1)], -1))
+        xyz = patch_xyz.repeat_interleave(self.per_patch, dim=1) + self.offset(h)
+        return xyz, h
+
+
+class UpsampleTransformer(nn.Module):
+    """SeedFormer's upsample transformer: attention over k neighbours, then ``factor`` children per point."""
+
+    def __init__(self, width: int, k: int, factor: int, step_scale: float):
+        super().__init__()
+        self.k, self.factor, self.width, self.step_scale = k, factor, width, step_scale
+        self.inp = mlp([3 + 2 * width, width])  # xyz, seed feature, parent feature
+        self.q, self.kv = nn.Linear(width, width), nn.Linear(width, 2 * width)
+        self.pos = nn.Sequential(mlp([3, 64]), nn.Linear(64, width))
+        self.attn = nn.Sequential(mlp([width, width]), nn.Linear(width, width))
+        self.child = nn.Linear(width, factor * width)
+        self.offset = nn.Sequential(mlp([width, 64]), nn.Linear(64, 3))
+
+    def forward(self, xyz, seed_xyz, seed_f, parent_f):
+        B, N, _ = xyz.shape
+        f = self.inp(torch.cat([xyz, interpolate(xyz, seed_xyz, seed_f), parent_f], -1))
+        idx = knn(xyz, xyz, self.k)
+        key, value = self.kv(f).chunk(2, -1)
+        pos = self.pos(xyz.unsqueeze(2) - gather(xyz, idx))
+        w = torch.softmax(self.attn(self.q(f).unsqueeze(2) - gather(key, idx) + pos), dim=2)
+        h = f + (w * (gather(value, idx) + pos)).sum(2)
+        children = torch.nn.functional.gelu(self.child(h)).reshape(B, N * self.factor, self.width)
+        step = torch.tanh(self.offset(children)) * self.step_scale
+        return xyz.repeat_interleave(self.factor, dim=1) + step, children
+
+
+class CompletionNet(nn.Module):
+    def __init__(self, config: CompletionNetConfig = CompletionNetConfig()):
+        super().__init__()
+        self.config = c = config
+        self.backbone = PointBackbone(c.backbone)
+        widths = [c.backbone.width * 2**i for i in range(len(c.backbone.strides))]
+        c_global = 256
+        self.global_mlp = mlp([widths[-1] + MOTION_DIM, c_global])
+        self.seeds = SeedGenerator(widths[-2], c_global, c.width, c.seeds_per_patch)
+        # Later layers move their children less: each refines the one before.
+        self.ups = nn.ModuleList(UpsampleTransformer(c.width, c.k, f, 0.1 / 2**i) for i, f in enumerate(c.up_factors))
+
+    def forward(self, partial: torch.Tensor, motion: torch.Tensor) -> list[torch.Tensor]:
+        """(B, N, 3) partial cloud and (B, 7) motion, part frame -> the clouds of every stage, coarse first."""
+        levels = self.backbone.encode(partial, partial)
+        g = self.global_mlp(torch.cat([levels[-1][1].amax(1), motion], -1))
+        seed_xyz, seed_f = self.seeds(levels[-2][0], levels[-2][1], g)
+        both = torch.cat([seed_xyz, partial], 1)
+        xyz = gather(both, fps_indices(both, self.config.n_coarse))
+        stages = [seed_xyz, xyz]
+        f = interpolate(xyz, seed_xyz, seed_f)
+        for up in self.ups:
+            xyz, f = up(xyz, seed_xyz, seed_f, f)
+            stages.append(xyz)
+        return stages
+
+    @torch.no_grad()
+    def complete(self, partial: np.ndarray, motion: np.ndarray) -> np.ndarray:
+        """One partial cloud (N, 3) and its motion vector, both in the part frame -> the completed cloud."""
+        self.eval()
+        out = self(torch.tensor(np.asarray(partial, np.float32))[None], torch.tensor(np.asarray(motion, np.float32))[None])
+        return out[-1][0].numpy()
+
+    def save(self, path: Path, card: dict) -> None:
+        save_weights(path, dc.asdict(self.config), self.state_dict(), card)
+
+    @staticmethod
+    def load(path: Path) -> "CompletionNet":
+        blob = load_weights(path, "drake-recon train completion")
+        cfg = dict(blob["config"])
+        cfg["backbone"] = backbone_config(cfg["backbone"])
+        cfg["up_factors"] = tuple(cfg["up_factors"])
+        net = CompletionNet(CompletionNetConfig(**cfg))
+        net.load_state_dict(blob["state"])
+        net.card = blob.get("card", {})
+        return net.eval()
