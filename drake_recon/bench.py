@@ -311,6 +311,116 @@ def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> 
     return figures, rows
 
 
+PAPER_COMPLETION = {"E_comp_cd": 0.254, "E_comp_emd": 1.583, "E_recon_cd": 0.448, "E_recon_emd": 0.999}
+COMPLETION_TARGETS = {"E_comp_cd": 0.20, "E_comp_emd": 1.2, "E_recon_cd": 0.30, "E_recon_emd": 0.8}
+
+
+def completed_test_parts(split: str, per_category: int, work: Path) -> tuple[list, list[np.ndarray], list[dict]]:
+    """Held-out parts: their partial clouds, the network's completions, and E_comp per part."""
+    from perception.completion_data import CompletionDataConfig
+    from perception.completion_data import build_dataset as build_surfaces
+    from perception.completion_net import CompletionNet
+    from perception.segmentation_data import SegmentationDataConfig
+    from perception.segmentation_data import build_dataset as build_pairs
+    from perception.train_completion import evaluate, network_input, object_samples
+
+    net = CompletionNet.load(MODELS_DIR / "completion.pt")  # fail before the minutes of work
+    pairs = build_pairs(work / "pairs", SegmentationDataConfig(split=split, per_category=per_category, workers=WORKERS))
+    surfaces = build_surfaces(work / "surfaces", CompletionDataConfig(split=split, per_category=per_category, workers=WORKERS))
+    rng = np.random.default_rng(0)
+    samples = [s for p, f in zip(pairs, surfaces) for s in object_samples(p, f, rng)]
+    rows = evaluate(net, tqdm(samples, desc="completion", unit="part", file=sys.stderr))
+    completed = []
+    for s in samples:
+        frame, x, m = network_input(s, net.config.n_input, np.random.default_rng(1))
+        completed.append(frame.back(net.complete(x, m)))
+    return samples, completed, rows
+
+
+def _per_category(rows: list[dict], keys: tuple[str, ...]) -> dict:
+    out = {}
+    for c in CATEGORIES:
+        rs = [r for r in rows if r["category"] == c]
+        if rs:
+            out[c] = {k: _mean([r[k] for r in rs]) for k in keys} | {"n_parts": len(rs)}
+    return out
+
+
+def bench_completion(split: str, per_category: int, work: Path, out: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
+    """E_comp (CD x1e3, EMD x1e2, object's normalised frame, 2,048 points) of the completion network, per part."""
+    from drake_recon.pictures import completion_picture
+
+    samples, completed, rows = completed_test_parts(split, per_category, work)
+    keys = ("E_comp_cd", "E_comp_emd", "cd_floor", "partial_cd")
+    per_cat = _per_category(rows, keys)
+    figures = {k: _mean([v[k] for v in per_cat.values()]) for k in keys}  # the paper averages over categories
+    figures.update({"infer_s": _median([r["infer_s"] for r in rows]), "n_parts": len(rows), "per_category": per_cat,
+                    "static_body": {k: _mean([r[k] for r in rows if r["static"]]) for k in keys},
+                    "moving_parts": {k: _mean([r[k] for r in rows if not r["static"]]) for k in keys},
+                    "input": "partial clouds cut from the noisy scan pairs by GROUND-TRUTH labels (segmentation is not yet in "
+                             "the loop); moving parts brought back by the true motion with the robot's fit error",
+                    "parts": rows})
+    for c in per_cat:  # one picture per category: its first moving part
+        k = next(i for i, s in enumerate(samples) if s.category == c and s.motion.any())
+        completion_picture(samples[k].partial, completed[k], samples[k].truth, out / f"completion_{c}.png",
+                           f"{c} {samples[k].part}: E_comp CD {rows[k]['E_comp_cd']:.3f} (floor {rows[k]['cd_floor']:.3f}), "
+                           f"EMD {rows[k]['E_comp_emd']:.2f}")
+    rows_md = [(f"{k} (mean over categories)", f"{figures[k]:.3f}", f"{PAPER_COMPLETION[k]:.3f}", f"target <= {COMPLETION_TARGETS[k]}")
+               for k in ("E_comp_cd", "E_comp_emd")]
+    rows_md += [("CD floor (two samplings of the truth, 2,048 points)", f"{figures['cd_floor']:.3f}", "-", ""),
+                ("CD of the partial input itself", f"{figures['partial_cd']:.3f}", "-", ""),
+                ("static bodies / moving parts: E_comp CD", f"{figures['static_body']['E_comp_cd']:.3f} / "
+                 f"{figures['moving_parts']['E_comp_cd']:.3f}", "-", ""),
+                ("infer_s per part (this CPU)", f"{figures['infer_s']:.3f}", "-", "")]
+    rows_md += [(f"{c}: CD / EMD / floor / partial ({v['n_parts']} parts)",
+                 f"{v['E_comp_cd']:.3f} / {v['E_comp_emd']:.2f} / {v['cd_floor']:.3f} / {v['partial_cd']:.3f}", "-", "")
+                for c, v in per_cat.items()]
+    rows_md.append(("input", "ground-truth-segmented partial clouds (said in the JSON)", "", ""))
+    return figures, rows_md
+
+
+def bench_meshing(split: str, per_category: int, work: Path, out: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
+    """E_recon (CD x1e3, EMD x1e2 on 2,048 surface samples) of every mesher on the same completed clouds."""
+    from drake_recon.errors import InputError
+    from drake_recon.metrics import chamfer, emd
+    from drake_recon.pictures import mesh_error_picture
+    from perception.meshing import DEFAULT_MESHER, MESHERS, mesh_cloud, surface_samples
+
+    samples, completed, _ = completed_test_parts(split, per_category, work)
+    rng = np.random.default_rng(0)
+    by_mesher, per_part = {}, {m: [] for m in MESHERS}
+    for mesher in MESHERS:
+        for k, (s, c) in enumerate(tqdm(list(zip(samples, completed)), desc=f"meshing ({mesher})", unit="part", file=sys.stderr)):
+            gt = s.truth[rng.choice(len(s.truth), 2048, replace=False)]
+            t0 = time.perf_counter()
+            try:
+                mesh = mesh_cloud(c, mesher)
+                mesh_s = time.perf_counter() - t0
+                pts = surface_samples(mesh, 2048, seed=k)
+                row = {"category": s.category, "part": s.part, "E_recon_cd": chamfer(pts, gt) * 1e3, "E_recon_emd": emd(pts, gt) * 1e2,
+                       "mesh_s": mesh_s, "failed": False}
+                if mesher == DEFAULT_MESHER and not any(r["category"] == s.category for r in per_part[mesher]) and s.motion.any():
+                    mesh_error_picture(mesh, s.truth, out / f"meshing_{s.category}.png",
+                                       f"{s.category} {s.part} ({mesher}): E_recon CD {row['E_recon_cd']:.3f}")
+            except InputError as e:
+                row = {"category": s.category, "part": s.part, "failed": True, "reason": str(e), "mesh_s": time.perf_counter() - t0}
+            per_part[mesher].append(row)
+        ok = [r for r in per_part[mesher] if not r["failed"]]
+        per_cat = _per_category(ok, ("E_recon_cd", "E_recon_emd", "mesh_s"))
+        by_mesher[mesher] = {k: _mean([v[k] for v in per_cat.values()]) for k in ("E_recon_cd", "E_recon_emd")} | \
+            {"mesh_s": _median([r["mesh_s"] for r in per_part[mesher]]), "failed": len(per_part[mesher]) - len(ok), "per_category": per_cat}
+    best = min(by_mesher, key=lambda m: by_mesher[m]["E_recon_cd"] + 1e3 * by_mesher[m]["failed"])
+    figures = {"default_mesher": DEFAULT_MESHER, "best_mesher": best, "E_recon_cd": by_mesher[DEFAULT_MESHER]["E_recon_cd"],
+               "E_recon_emd": by_mesher[DEFAULT_MESHER]["E_recon_emd"], "by_mesher": by_mesher,
+               "per_category": by_mesher[DEFAULT_MESHER]["per_category"], "n_parts": len(samples),
+               "input": "the completion network's clouds of ground-truth-segmented partial clouds"}
+    rows = [(f"{k} ({DEFAULT_MESHER}, the default)", f"{figures[k]:.3f}", f"{PAPER_COMPLETION[k]:.3f}", f"target <= {COMPLETION_TARGETS[k]}")
+            for k in ("E_recon_cd", "E_recon_emd")]
+    rows += [(f"{m}: CD / EMD / s per part / failed", f"{v['E_recon_cd']:.3f} / {v['E_recon_emd']:.3f} / {v['mesh_s']:.2f} / {v['failed']}",
+              "-", "best" if m == best else "") for m, v in by_mesher.items()]
+    return figures, rows
+
+
 def run_jobs(jobs: list[InteractJob], desc: str) -> list[tuple[InteractJob, dict]]:
     """Interaction runs in worker processes, in category then seed order."""
     with multiprocessing.get_context("spawn").Pool(WORKERS) as pool:
@@ -326,7 +436,8 @@ def _median(xs) -> float:
     return float(np.median(xs)) if xs else float("nan")
 
 
-STAGES = {"scan": bench_scan, "robot": bench_robot, "interaction": bench_interaction, "segmentation": bench_segmentation}
+STAGES = {"scan": bench_scan, "robot": bench_robot, "interaction": bench_interaction, "segmentation": bench_segmentation,
+          "completion": bench_completion, "meshing": bench_meshing}
 
 
 def run_bench(stage: str, split: str, per_category: int, out: Path) -> dict:

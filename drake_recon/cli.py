@@ -109,13 +109,18 @@ def cmd_train(args) -> None:
     elif args.kind == "segmentation":
         from perception.train_segmentation import SegTrainConfig, train
 
-        train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", epochs=args.epochs or 15, batch=args.batch or 4,
-                             seed=args.seed), quiet=args.quiet)
+        train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", seed=args.seed, **_given(args, "epochs", "batch")),
+              quiet=args.quiet)
     else:
         from perception.train_completion import CompletionTrainConfig, train
 
-        train(CompletionTrainConfig(data=data, pairs=args.pairs, out=args.out or str(MODELS_DIR / "completion.pt"),
-                                    epochs=args.epochs or 12, batch=args.batch or 8, seed=args.seed), quiet=args.quiet)
+        train(CompletionTrainConfig(data=data, pairs=args.pairs, seed=args.seed, **_given(args, "out", "epochs", "batch")),
+              quiet=args.quiet)
+
+
+def _given(args, *names: str) -> dict:
+    """The options the user set, so that the training configs keep their own defaults."""
+    return {n: getattr(args, n) for n in names if getattr(args, n) is not None}
 
 
 def cmd_demo(args) -> None:
@@ -155,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_interact)
 
     p = sub.add_parser("bench", help="measure a stage over held-out objects; writes STAGE.json and STAGE.md")
-    p.add_argument("stage", choices=("scan", "robot", "interaction", "segmentation"))
+    p.add_argument("stage", choices=("scan", "robot", "interaction", "segmentation", "completion", "meshing"))
     p.add_argument("--split", choices=("train", "test"), default="test")
     p.add_argument("--per-category", type=int, default=3)
     p.add_argument("--out", required=True)
@@ -177,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", help="default data/KIND")
     p.add_argument("--out", help="default models/KIND.pt (segmentation ablations: models/segmentation_VARIANT.pt)")
     p.add_argument("--batch", type=int, help="default 8 (interaction, completion), 4 (segmentation)")
-    p.add_argument("--epochs", type=int, help="segmentation and completion: default 15 and 12")
+    p.add_argument("--epochs", type=int, help="segmentation and completion (default: their training config's)")
     g = p.add_argument_group("interaction")
     g.add_argument("--epochs-critic", type=int, default=6, help="phase 1: the critic alone")
     g.add_argument("--epochs-joint", type=int, default=8, help="phase 2: all decoders under the critic's guidance")

@@ -96,3 +96,56 @@ def segmentation_picture(xyz0: np.ndarray, xyz1: np.ndarray, predicted: tuple, t
     fig.tight_layout(rect=(0, 0.04, 1, 0.96))
     fig.savefig(out, dpi=100)
     plt.close(fig)
+
+
+def _cloud_axes(ax, p: np.ndarray, color, title: str) -> None:
+    ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=color, s=1.5, depthshade=False, linewidths=0)
+    _equal_axes(ax, p, title)
+
+
+def _equal_axes(ax, p: np.ndarray, title: str) -> None:
+    lo, hi = p.min(0), p.max(0)
+    half, mid = (hi - lo).max() / 2 + 1e-3, (lo + hi) / 2
+    ax.set_box_aspect((1, 1, 1))
+    ax.set_xlim(mid[0] - half, mid[0] + half), ax.set_ylim(mid[1] - half, mid[1] + half), ax.set_zlim(mid[2] - half, mid[2] + half)
+    ax.view_init(elev=25, azim=-30)
+    ax.set_title(title)
+
+
+def completion_picture(partial: np.ndarray, completed: np.ndarray, truth: np.ndarray, out: Path, title: str = "") -> None:
+    """Partial input, completed cloud and ground truth of one part, side by side (object's normalised frame)."""
+    fig = plt.figure(figsize=(15, 5.5))
+    for k, (p, color, name) in enumerate([(partial, "tab:gray", f"partial input ({len(partial)} points)"),
+                                          (completed, "tab:blue", f"completed ({len(completed)} points)"),
+                                          (truth, "tab:green", "ground truth surface")]):
+        _cloud_axes(fig.add_subplot(1, 3, k + 1, projection="3d"), p, color, name)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+
+
+def mesh_error_picture(mesh, truth: np.ndarray, out: Path, title: str = "") -> None:
+    """The mesh, and the mesh coloured by each face's distance to the ground-truth surface (the paper's error map)."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+    from scipy.spatial import cKDTree
+
+    tris = mesh.vertices[mesh.faces]
+    err, _ = cKDTree(truth).query(tris.mean(1))
+    fig = plt.figure(figsize=(12, 6))
+    for k, (colors, name) in enumerate([(None, f"mesh ({len(mesh.faces)} triangles)"), (err, "distance to the truth")]):
+        ax = fig.add_subplot(1, 2, k + 1, projection="3d")
+        poly = Poly3DCollection(tris, linewidths=0)
+        if colors is None:
+            poly.set_facecolor((0.6, 0.7, 0.85))
+        else:
+            poly.set_array(colors)
+            poly.set_cmap("magma")
+            poly.set_clim(0, max(float(np.quantile(colors, 0.98)), 1e-4))
+            fig.colorbar(poly, ax=ax, shrink=0.6, label="normalised units")
+        ax.add_collection3d(poly)
+        _equal_axes(ax, mesh.vertices, name)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)

@@ -20,9 +20,14 @@ import torch
 from torch import nn
 
 from perception.backbone import BackboneConfig, PointBackbone, fps_indices, gather, mlp
+from perception.sampling import farthest_point_indices
 from perception.weights import backbone_config, load_weights, save_weights
 
 MOTION_DIM = 7
+MIN_POINTS = 64  # fewer points give the network nothing to complete
+FLAT = 2e-3  # smallest/largest principal spread below this: a plane (real panels, seen with depth noise, stay above)
+THIN = 1e-2  # second/largest below this: a line
+SLAB = 0.01  # normalised units; the thickness given to a flat cloud
 
 
 @dc.dataclass(frozen=True)
@@ -36,6 +41,30 @@ class CompletionNetConfig:
     up_factors: tuple = (1, 2, 4)
     width: int = 64  # seed and point features
     k: int = 16  # neighbours of the upsampling attention (the release: 20)
+
+
+@dc.dataclass(frozen=True)
+class PartFrame:
+    """The part's own frame (the release): bounding-box centre to 0, diagonal to 1."""
+
+    centre: np.ndarray
+    scale: float
+
+    @staticmethod
+    def of(points: np.ndarray) -> "PartFrame":
+        lo, hi = points.min(0), points.max(0)
+        return PartFrame((lo + hi) / 2, 1.0 / max(float(np.linalg.norm(hi - lo)), 1e-6))
+
+    def to(self, p: np.ndarray) -> np.ndarray:
+        return ((p - self.centre) * self.scale).astype(np.float32)
+
+    def back(self, p: np.ndarray) -> np.ndarray:
+        return p / self.scale + self.centre
+
+    def motion(self, m: np.ndarray) -> np.ndarray:
+        if not m.any():
+            return m.astype(np.float32)
+        return np.concatenate([m[:1], (m[1:4] - self.centre) * self.scale, m[4:]]).astype(np.float32)
 
 
 def knn(query: torch.Tensor, points: torch.Tensor, k: int) -> torch.Tensor:
@@ -140,3 +169,22 @@ class CompletionNet(nn.Module):
         net.load_state_dict(blob["state"])
         net.card = blob.get("card", {})
         return net.eval()
+
+
+def complete_part(net: CompletionNet, partial: np.ndarray, motion: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+    """Complete one part's cloud (object's normalised frame) and say how; degenerate clouds get a
+    fallback instead of the network: too few points are kept as measured, a line too, a plane
+    becomes a thin slab."""
+    partial = np.asarray(partial, float)
+    if len(partial) < MIN_POINTS:
+        return partial, f"kept as measured: {len(partial)} points are too few to complete (at least {MIN_POINTS})"
+    spread = np.linalg.svd(partial - partial.mean(0), compute_uv=False)
+    if spread[1] < THIN * spread[0]:
+        return partial, "kept as measured: the points lie on a line"
+    if spread[2] < FLAT * spread[0]:
+        normal = np.linalg.svd(partial - partial.mean(0))[2][2]
+        offsets = rng.uniform(-SLAB / 2, SLAB / 2, len(partial))[:, None] * normal
+        return np.concatenate([partial, partial + offsets]), f"a {SLAB} thick slab: the points lie on a plane"
+    frame = PartFrame.of(partial)
+    x = frame.to(partial[farthest_point_indices(partial, net.config.n_input, rng)])
+    return frame.back(net.complete(x, frame.motion(np.asarray(motion, np.float32)))), "completed by the network"

@@ -26,7 +26,7 @@ from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer, emd
 from perception.completion_data import moving_partial, static_partial
-from perception.completion_net import MOTION_DIM, CompletionNet, CompletionNetConfig
+from perception.completion_net import MOTION_DIM, CompletionNet, CompletionNetConfig, PartFrame
 from perception.object_datasets import split_files
 from perception.sampling import farthest_point_indices
 from perception.segmentation_data import MotionNoise, noisy_axis
@@ -47,36 +47,12 @@ class CompletionSample:
     part: str
 
 
-@dc.dataclass(frozen=True)
-class PartFrame:
-    """The part's own frame (the release): bounding-box centre to 0, diagonal to 1."""
-
-    centre: np.ndarray
-    scale: float
-
-    @staticmethod
-    def of(points: np.ndarray) -> "PartFrame":
-        lo, hi = points.min(0), points.max(0)
-        return PartFrame((lo + hi) / 2, 1.0 / max(float(np.linalg.norm(hi - lo)), 1e-6))
-
-    def to(self, p: np.ndarray) -> np.ndarray:
-        return ((p - self.centre) * self.scale).astype(np.float32)
-
-    def back(self, p: np.ndarray) -> np.ndarray:
-        return p / self.scale + self.centre
-
-    def motion(self, m: np.ndarray) -> np.ndarray:
-        if not m.any():
-            return m.astype(np.float32)
-        return np.concatenate([m[:1], (m[1:4] - self.centre) * self.scale, m[4:]]).astype(np.float32)
-
-
 @dc.dataclass
 class CompletionTrainConfig:
     data: str = "data/completion"
     pairs: str = "data/segmentation"
     out: str = str(MODELS_DIR / "completion.pt")
-    epochs: int = 12
+    epochs: int = 8
     batch: int = 8
     lr: float = 1e-3
     weight_decay: float = 1e-4

@@ -42,7 +42,7 @@ class SegTrainConfig:
     data: str = "data/segmentation"
     variant: str = "full"
     out: str = ""  # default: models/ + MODEL_FILES[variant]
-    epochs: int = 15
+    epochs: int = 12
     batch: int = 4
     lr: float = 2e-3
     weight_decay: float = 1e-4

@@ -1,0 +1,66 @@
+"""Part meshes from completed clouds (the paper's step 8, second half).
+
+Open3D's screened Poisson, ball pivoting and alpha shapes, each selectable; the paper's
+pretrained Neural Dual Contouring has no weights to be had here (an NDC trained on the
+project's meshes is the issue's next step). The measured best is ``DEFAULT_MESHER``
+(`drake-recon bench meshing`). Clouds are in the object's normalised frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+import trimesh
+from scipy.spatial import cKDTree
+
+from drake_recon.errors import InputError
+
+MESHERS = ("poisson", "ball_pivoting", "alpha_shape")
+DEFAULT_MESHER = "ball_pivoting"
+NORMAL_KNN = 20
+POISSON_DEPTH = 8  # a 256^3 octree over the part: finer than the completion's point spacing
+POISSON_TRIM = 0.05  # share of lowest-density vertices removed (Poisson closes open parts with a balloon)
+
+
+def _spacing(points: np.ndarray) -> float:
+    d, _ = cKDTree(points).query(points, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(NORMAL_KNN))
+    pcd.orient_normals_consistent_tangent_plane(NORMAL_KNN)
+    return pcd
+
+
+def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER) -> trimesh.Trimesh:
+    """A triangle mesh through ``points`` (N, 3); an error names what went wrong instead of an empty mesh."""
+    if mesher not in MESHERS:
+        raise InputError(f"unknown mesher {mesher!r}; use one of {', '.join(MESHERS)}")
+    points = np.asarray(points, float)
+    if len(points) < 16:
+        raise InputError(f"{len(points)} points are too few to mesh")
+    pcd = _cloud(points)
+    h = _spacing(points)
+    if mesher == "poisson":
+        mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=POISSON_DEPTH)
+        density = np.asarray(density)
+        mesh.remove_vertices_by_mask(density < np.quantile(density, POISSON_TRIM))
+        # Poisson's surface reaches past the cloud's box; keep it within a few spacings of the points.
+        lo, hi = points.min(0) - 3 * h, points.max(0) + 3 * h
+        mesh = mesh.crop(o3d.geometry.AxisAlignedBoundingBox(lo, hi))
+    elif mesher == "ball_pivoting":
+        mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(pcd, o3d.utility.DoubleVector([1.5 * h, 3 * h, 6 * h]))
+    else:
+        mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_alpha_shape(pcd, 4 * h)
+    out = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=True)
+    if len(out.faces) == 0:
+        raise InputError(f"{mesher} made no triangle from {len(points)} points")
+    return out
+
+
+def surface_samples(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> np.ndarray:
+    """``n`` points uniformly on the mesh's area (E_recon's samples)."""
+    points, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return np.asarray(points)

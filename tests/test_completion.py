@@ -1,0 +1,109 @@
+"""Completion and meshing: partial clouds, the network, degenerate input, the meshers, EMD."""
+
+import numpy as np
+import pytest
+import torch
+
+from drake_recon.config import MODELS_DIR
+from drake_recon.errors import InputError
+from drake_recon.metrics import chamfer, emd
+from perception.completion_data import CompletionDataConfig, moving_partial, object_surfaces, static_partial
+from perception.completion_net import CompletionNet, PartFrame, complete_part
+from perception.meshing import MESHERS, mesh_cloud, surface_samples
+from perception.segmentation_data import SegmentationDataConfig, object_pairs
+from perception.train_completion import CompletionSample, loss_of
+
+
+@pytest.fixture(scope="module")
+def storage():
+    pairs = object_pairs("storage", 3, SegmentationDataConfig())  # a drawer and a door
+    return pairs, object_surfaces("storage", 3, CompletionDataConfig())
+
+
+def _to_object(surfaces, p):
+    T = surfaces["T_NW"]
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def test_partial_clouds_lie_on_their_parts_surface(storage):
+    pairs, surfaces = storage
+    assert surfaces["surfaces"].shape == (3, 8192, 3) and list(surfaces["part_names"]) == ["body", "drawer_0", "door_0"]
+    for j, part in enumerate(pairs["part"]):
+        partial = _to_object(surfaces, moving_partial(pairs, j).points)
+        own = chamfer(partial[::4], surfaces["surfaces"][part])
+        others = chamfer(partial[::4], surfaces["surfaces"][0])
+        assert own < 0.25 * others, "a moving part's partial cloud must sit on its own surface, in the rest pose"
+    body = _to_object(surfaces, static_partial(pairs).points)
+    assert chamfer(body[::4], surfaces["surfaces"][0]) < chamfer(body[::4], surfaces["surfaces"][2])
+
+
+def test_part_frame_round_trip():
+    p = np.random.default_rng(0).random((100, 3)) * [1, 2, 3]
+    f = PartFrame.of(p)
+    q = f.to(p)
+    assert np.linalg.norm(q.max(0) - q.min(0)) == pytest.approx(1.0, abs=1e-5)
+    assert np.allclose(f.back(q), p, atol=1e-5)
+    assert not f.motion(np.zeros(7)).any()
+
+
+def test_training_steps_reduce_the_loss_on_one_part(storage):
+    pairs, surfaces = storage
+    partial = _to_object(surfaces, moving_partial(pairs, 1).points)
+    sample = CompletionSample(partial, surfaces["surfaces"][2], np.array([1, 0.7, 0.2, 0.1, 0, 0, 1], np.float32), "storage", "door_0")
+    torch.manual_seed(0)
+    net = CompletionNet()
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
+    rng = np.random.default_rng(0)
+    first = None
+    for _ in range(8):
+        loss, stages = loss_of(net, [sample], rng)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = first or stages[-1]
+    assert stages[-1] < 0.8 * first
+    out = complete_part(net, partial, sample.motion, rng)
+    assert out[0].shape == (4096, 3) and out[1] == "completed by the network"
+
+
+def test_degenerate_clouds_get_a_fallback_that_says_what_it_did():
+    net = CompletionNet()
+    rng = np.random.default_rng(0)
+    few, note = complete_part(net, np.zeros((10, 3)), np.zeros(7), rng)
+    assert len(few) == 10 and "too few" in note
+    line = np.outer(np.linspace(0, 1, 200), [1.0, 0.5, 0.2])
+    assert "line" in complete_part(net, line, np.zeros(7), rng)[1]
+    plane = np.column_stack([rng.random(500), rng.random(500), np.zeros(500)])
+    slab, note = complete_part(net, plane, np.zeros(7), rng)
+    assert "slab" in note and 0.004 < np.ptp(slab[:, 2]) <= 0.0101
+
+
+@pytest.mark.parametrize("mesher", MESHERS)
+def test_meshers_reproduce_a_sphere(mesher):
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(3000, 3))
+    p = 0.3 * p / np.linalg.norm(p, axis=1, keepdims=True) + rng.normal(0, 0.002, p.shape)  # exactly co-spherical points
+    mesh = mesh_cloud(p, mesher)  # leave the alpha shape's Delaunay degenerate
+    assert chamfer(surface_samples(mesh, 2048), p[:2048]) < 5e-4
+
+
+def test_meshing_refuses_what_it_cannot_mesh():
+    with pytest.raises(InputError, match="unknown mesher"):
+        mesh_cloud(np.zeros((100, 3)), "marching")
+    with pytest.raises(InputError, match="too few"):
+        mesh_cloud(np.zeros((5, 3)))
+
+
+def test_emd_is_the_optimal_matching():
+    a = np.random.default_rng(0).random((64, 3))
+    assert emd(a, a[::-1]) == pytest.approx(0.0)
+    assert emd(a, a + [0.1, 0, 0]) == pytest.approx(0.1)
+    with pytest.raises(ValueError):
+        emd(a, a[:10])
+
+
+def test_shipped_weights_load_with_their_card():
+    net = CompletionNet.load(MODELS_DIR / "completion.pt")
+    assert (MODELS_DIR / "completion.md").is_file()
+    m = net.card["metrics"]
+    assert m["E_comp_cd"] < m["partial_cd"], "completion must beat its own input"
