@@ -183,7 +183,7 @@ def bench_interaction(split: str, per_category: int, work: Path, out: Path) -> t
             figures.update({"A_action_where2act": summary["A_action"], "termination_exact_where2act": summary["termination_exact"],
                             "parts_found_share_where2act": summary["parts_found_share"], "where2act": summary})
     figures["executor"] = "the Fetch (robot issue): base placement, IK, compliant pull, restore"
-    figures["masking"] = "opened parts masked out of the cloud by ground-truth part labels until the segmentation network lands"
+    figures["masking"] = "opened parts masked out of the cloud by ground-truth part labels until segmentation joins the robot's loop"
     for job, _ in runs:  # one picture per category: the first object's first map, with the chosen action
         src = Path(job.work) / job.name / "interactability.png"
         dst = out / f"interaction_{job.category}_{Path(job.model).stem}.png"
@@ -201,7 +201,7 @@ def bench_interaction(split: str, per_category: int, work: Path, out: Path) -> t
     rows += [(f"{c}: A_action rule / where2act (found/true, actions)",
               f"{v['A_action']:.2f} / {figures['where2act']['per_category'][c]['A_action']:.2f} ({v['parts_found']}/{v['parts_true']}, "
               f"{v['actions']})", f"{PAPER_A_ACTION[c]:.2f}", "") for c, v in figures["per_category"].items()]
-    rows.append(("masking", "ground-truth part labels (segmentation: issue 5)", "", ""))
+    rows.append(("masking", "ground-truth part labels (segmentation joins the loop: issue 7)", "", ""))
     return figures, rows
 
 
@@ -248,7 +248,7 @@ SEGMENTATION_TARGETS = (0.97, 0.975, 0.99, 0.99)
 def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
     """The segmentation network and both ablations on the same held-out scan pairs, in one run."""
     from drake_recon.pictures import segmentation_picture
-    from perception.segmentation_data import MotionNoise, SegmentationDataConfig, build_dataset, make_pair
+    from perception.segmentation_data import END_CLASSES, MotionNoise, SegmentationDataConfig, build_dataset, make_pair
     from perception.segmentation_net import SegmentationNet
     from perception.train_segmentation import FIGURES, MODEL_FILES, load_objects, pair_index, score_pairs
 
@@ -275,6 +275,8 @@ def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> 
                 per_cat[c] = {k: _mean([r[k] for r in rs]) for k in FIGURES} | {"n_pairs": len(rs)}
         summary = {k: _mean([v[k] for v in per_cat.values()]) for k in FIGURES}  # the paper averages over categories
         summary["infer_s"] = _median([r["infer_s"] for r in rows_v])
+        counts = np.sum([r["end_counts"] for r in rows_v], axis=0)  # (class, intersection/union) over all pairs
+        summary["end_iou_per_class_pooled"] = dict(zip(END_CLASSES, (counts[:, 0] / np.maximum(counts[:, 1], 1)).round(4).tolist()))
         if variant == "full":
             figures.update(summary)
             figures["per_category"] = per_cat
@@ -287,7 +289,8 @@ def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> 
                 facing = p.normals0.mean(0) * np.array([1.0, 1.0, 0.0])  # most of a scan faces the first view
                 segmentation_picture(p.xyz0, p.xyz1, net.predict(p), (p.labels0, p.labels1), 0.5 + facing / np.linalg.norm(facing),
                                      out / f"segmentation_{c}.png",
-                                     f"{c}: part {int(objects[items[k][0]]['part'][items[k][1]])} opened "
+                                     f"{c}: part {int(objects[items[k][0]]['part'][items[k][1]])} "
+                                     f"({objects[items[k][0]]['joint_type'][items[k][1]]}) opened "
                                      f"(mIoU start {rows_v[k]['mIoU_start']:.3f}, end {rows_v[k]['mIoU_end']:.3f})")
         else:
             ablations[variant] = summary | {"per_category": per_cat}
@@ -301,6 +304,9 @@ def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> 
                  for n, k in enumerate(FIGURES)]
     rows.append(("infer_s per pair (this CPU; ours / without motion / baseline)",
                  " / ".join(f"{(figures if v == 'full' else ablations[v])['infer_s']:.3f}" for v in nets), "-", ""))
+    rows.append(("end-scan IoU per class, pooled over pairs (static / moving / revealed)",
+                 " / ".join(f"{v:.3f}" for v in figures["end_iou_per_class_pooled"].values()), "-", "small revealed areas weigh "
+                 "as much as large ones in the per-pair mIoU"))
     if "updated_c0" in figures:
         u = figures["updated_c0"]
         rows.append((f"ours on pairs with C0 updated after another part ({u['n_pairs']}): mIoU start / end, A_seg start / end",
@@ -367,7 +373,7 @@ def bench_completion(split: str, per_category: int, work: Path, out: Path) -> tu
                            f"EMD {rows[k]['E_comp_emd']:.2f}")
     rows_md = [(f"{k} (mean over categories)", f"{figures[k]:.3f}", f"{PAPER_COMPLETION[k]:.3f}", f"target <= {COMPLETION_TARGETS[k]}")
                for k in ("E_comp_cd", "E_comp_emd")]
-    rows_md += [("CD floor (two samplings of the truth, 2,048 points)", f"{figures['cd_floor']:.3f}", "-", ""),
+    rows_md += [("CD floor (two 2,048-point draws of the 8,192 truth samples)", f"{figures['cd_floor']:.3f}", "-", ""),
                 ("CD of the partial input itself", f"{figures['partial_cd']:.3f}", "-", ""),
                 ("static bodies / moving parts: E_comp CD", f"{figures['static_body']['E_comp_cd']:.3f} / "
                  f"{figures['moving_parts']['E_comp_cd']:.3f}", "-", ""),

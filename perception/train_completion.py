@@ -122,8 +122,9 @@ def loss_of(net: CompletionNet, batch: list[CompletionSample], rng: np.random.Ge
     return sum(losses), [v.item() for v in losses]
 
 
-def evaluate(net: CompletionNet, samples: list[CompletionSample], seed: int = 1) -> list[dict]:
-    """E_comp per part (object's normalised frame): CD x1e3 and EMD x1e2 on 2,048 points, the CD floor, the time."""
+def evaluate(net: CompletionNet, samples: list[CompletionSample], seed: int = 1, with_emd: bool = True) -> list[dict]:
+    """E_comp per part (object's normalised frame): CD x1e3 and EMD x1e2 on 2,048 points, the CD floor, the time.
+    EMD (an exact matching, 0.6 s a part) can be left out of the per-epoch validation."""
     rng = np.random.default_rng(seed)
     rows = []
     for s in samples:
@@ -135,7 +136,7 @@ def evaluate(net: CompletionNet, samples: list[CompletionSample], seed: int = 1)
         gt = s.truth[rng.choice(len(s.truth), EVAL_POINTS, replace=False)]
         other = s.truth[rng.choice(len(s.truth), EVAL_POINTS, replace=False)]
         rows.append({"category": s.category, "part": s.part, "static": not s.motion.any(), "E_comp_cd": chamfer(pred, gt) * 1e3,
-                     "E_comp_emd": emd(pred, gt) * 1e2, "cd_floor": chamfer(other, gt) * 1e3,
+                     "E_comp_emd": emd(pred, gt) * 1e2 if with_emd else float("nan"), "cd_floor": chamfer(other, gt) * 1e3,
                      "partial_cd": chamfer(s.partial[farthest_point_indices(s.partial, EVAL_POINTS, rng)], gt) * 1e3,
                      "infer_s": infer})
     return rows
@@ -180,7 +181,7 @@ def train(config: CompletionTrainConfig, quiet: bool = False) -> dict:
                 bar.set_postfix({"final_cd_l1": f"{stages[-1]:.4f}"})
             fh.flush()
             if val:
-                rows = evaluate(net, val)
+                rows = evaluate(net, val, with_emd=epoch == config.epochs - 1)
                 m = {k: float(np.mean([r[k] for r in rows])) for k in ("E_comp_cd", "E_comp_emd", "cd_floor", "partial_cd")}
                 history.append({"epoch": epoch, **m})
                 say(f"epoch {epoch + 1}: " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))

@@ -118,7 +118,9 @@ def score_pairs(net: SegmentationNet, pairs: list[ScanPair]) -> list[dict]:
         y0, y1 = net.predict(p)
         rows.append({"mIoU_start": mean_iou(y0, p.labels0, len(START_CLASSES)), "mIoU_end": mean_iou(y1, p.labels1, len(END_CLASSES)),
                      "A_seg_start": segmentation_accuracy(y0, p.labels0), "A_seg_end": segmentation_accuracy(y1, p.labels1),
-                     "infer_s": time.perf_counter() - t})
+                     "infer_s": time.perf_counter() - t,
+                     "end_counts": [(np.count_nonzero((y1 == c) & (p.labels1 == c)), np.count_nonzero((y1 == c) | (p.labels1 == c)))
+                                    for c in range(len(END_CLASSES))]})
     return rows
 
 
