@@ -22,6 +22,7 @@ from drake_recon.objects.categories import generate
 from drake_recon.objects.model import normalisation
 from perception.cloud_update import Cloud, merge, part_cloud
 from perception.object_datasets import build_per_object
+from perception.segmentation_data import MOVING, STATIC
 
 GT_POINTS = 8192  # samples on each part's ground-truth surface
 
@@ -60,8 +61,8 @@ def moving_partial(d, j: int, joint=None) -> Cloud:
     ``joint`` (type, origin, direction, amount) replaces the true motion (a fitted one)."""
     part = int(d["part"][j])
     joint = joint or (str(d["joint_type"][j]), d["joint_origin"][j], d["joint_direction"][j], float(d["opened"][j]))
-    return part_cloud(scan_cloud(d, 0), np.where(d["part_ids"][0] == part, 1, 0), scan_cloud(d, j + 1),
-                      np.where(d["part_ids"][j + 1] == part, 1, 0), *joint)
+    return part_cloud(scan_cloud(d, 0), np.where(d["part_ids"][0] == part, MOVING, STATIC), scan_cloud(d, j + 1),
+                      np.where(d["part_ids"][j + 1] == part, MOVING, STATIC), *joint)
 
 
 def static_partial(d) -> Cloud:
