@@ -30,7 +30,7 @@ from perception.completion_net import MOTION_DIM, CompletionNet, CompletionNetCo
 from perception.object_datasets import split_files
 from perception.sampling import farthest_point_indices
 from perception.segmentation_data import MotionNoise, noisy_axis
-from perception.weights import publish, shown, training_time
+from perception.weights import model_card, publish, shown
 
 EVAL_POINTS = 2048  # samples per part for CD and EMD (DESIGN.md section 5)
 RANGE_ERROR = 0.05  # share of the opened amount the fit gets wrong (bench robot: range error about 5 %)
@@ -186,27 +186,20 @@ def train(config: CompletionTrainConfig, quiet: bool = False) -> dict:
                 history.append({"epoch": epoch, **m})
                 say(f"epoch {epoch + 1}: " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))
     wall = time.perf_counter() - t0
-    metrics = {k: v for k, v in (history[-1] if history else {}).items() if k != "epoch"}
-    card = {
-        "name": "Completion network (SeedFormer-style, conditioned on the motion vector)",
-        "summary": "Point backbone shared with the other networks (plain PyTorch, CPU), a seed generator and upsampling "
-                   "transformers; completes one part's partial cloud (2,048 points in, 4,096 out) in the part frame.",
-        "facts": {"data": f"{len(train_files)} training objects (their static bodies and moving parts), {len(val)} parts of "
-                          f"{len(val_files)} held-out training-split objects for validation; `drake-recon data segmentation` "
-                          "then `drake-recon data completion`",
-                  "partial clouds": "cut from the noisy scans by ground-truth labels; moving parts brought back by the true "
-                                    f"motion with the robot's fit error ({MotionNoise().direction_deg} deg, "
-                                    f"{MotionNoise().position} units, {RANGE_ERROR:.0%} of the range)",
-                  "command": f"drake-recon train completion --data {config.data} --pairs {config.pairs} --out {shown(out)} "
-                             f"--epochs {config.epochs}",
-                  "training_time": training_time(wall),
-                  "parameters": sum(p.numel() for p in net.parameters()),
-                  "loss": "Chamfer-L1 at every stage (seeds, coarse, each upsampling)",
-                  "metrics": "object's normalised frame, 2,048 points: CD x1e3, EMD x1e2; cd_floor = two samplings of the truth",
-                  "log": shown(log_path)},
-        "metrics": metrics,
-        "config": {"train": dc.asdict(config), "net": dc.asdict(net.config)},
-        "history": history,
-    }
+    card = model_card(
+        "Completion network (SeedFormer-style, conditioned on the motion vector)",
+        "Point backbone shared with the other networks (plain PyTorch, CPU), a seed generator and upsampling "
+        "transformers; completes one part's partial cloud (2,048 points in, 4,096 out) in the part frame.",
+        {"data": f"{len(train_files)} training objects (their static bodies and moving parts), {len(val)} parts of "
+                 f"{len(val_files)} held-out training-split objects for validation; `drake-recon data segmentation` "
+                 "then `drake-recon data completion`",
+         "partial clouds": "cut from the noisy scans by ground-truth labels; moving parts brought back by the true "
+                           f"motion with the robot's fit error ({MotionNoise().direction_deg} deg, "
+                           f"{MotionNoise().position} units, {RANGE_ERROR:.0%} of the range)",
+         "command": f"drake-recon train completion --data {config.data} --pairs {config.pairs} --out {shown(out)} "
+                    f"--epochs {config.epochs}",
+         "loss": "Chamfer-L1 at every stage (seeds, coarse, each upsampling)",
+         "metrics": "object's normalised frame, 2,048 points: CD x1e3, EMD x1e2; cd_floor = two 2,048-point draws of the 8,192 truth samples"},
+        net, config, history, wall, log_path)
     say(f"{publish(net, out, card)} after {wall / 60:.1f} min")
     return card

@@ -30,7 +30,7 @@ from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
 from perception.interaction_net import InteractionNet, InteractionNetConfig
 from perception.object_datasets import split_files
-from perception.weights import publish, shown, training_time
+from perception.weights import model_card, publish, shown
 from perception.interaction_rules import cone_directions
 
 LOSS_WEIGHTS = (1.0, 1.0, 50.0)  # critic, proposal, interactability (the paper)
@@ -236,29 +236,21 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
                     history.append({"phase": phase, "epoch": epoch, **m})
                     say(f"{phase} epoch {epoch + 1}: " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))
     wall = time.perf_counter() - t0
-    metrics = history[-1] if history else {}
-    metrics = {k: v for k, v in metrics.items() if k not in ("phase", "epoch")}
-    card = {
-        "name": "Interaction network (interactability map, pull proposals, critic)",
-        "summary": "PointNeXt-style backbone (plain PyTorch, CPU) with the paper's three decoders, trained on "
-                   + ("rule labels (the paper's physics rule, zeroed where the suction cup cannot seal)" if config.labels == "rule"
-                      else "Where2Act-style labels (pulls executed in Drake by a free-floating cup)")
-                   + " of noisy scans of the project's generated objects.",
-        "facts": {"data": f"{len(train_files)} training objects ({len(tr)} states: rest and parts masked out), "
-                          f"{len(val_files)} held-out training-split objects for validation; `drake-recon data interaction`",
-                  "labels": "the paper's rule with the cup's sealability" if config.labels == "rule" else
-                            "Where2Act-style: executed pulls of a free-floating cup in Drake, success 0/1",
-                  "command": f"drake-recon train interaction --data {config.data} --labels {config.labels} --out {shown(out)} "
-                             f"--epochs-critic {config.epochs_critic} --epochs-joint {config.epochs_joint}",
-                  "training_time": training_time(wall),
-                  "parameters": sum(p.numel() for p in net.parameters()),
-                  "loss_weights": "critic 1, proposal 1, interactability 50",
-                  "interactability_target": "the critic's mean around the proposal (the paper's)" if map_target == "critic"
-                                            else "the best labelled pull at the point",
-                  "log": shown(log_path)},
-        "metrics": metrics,
-        "config": {"train": dc.asdict(config), "net": dc.asdict(net.config)},
-        "history": history,
-    }
+    card = model_card(
+        "Interaction network (interactability map, pull proposals, critic)",
+        "PointNeXt-style backbone (plain PyTorch, CPU) with the paper's three decoders, trained on "
+        + ("rule labels (the paper's physics rule, zeroed where the suction cup cannot seal)" if config.labels == "rule"
+           else "Where2Act-style labels (pulls executed in Drake by a free-floating cup)")
+        + " of noisy scans of the project's generated objects.",
+        {"data": f"{len(train_files)} training objects ({len(tr)} states: rest and parts masked out), "
+                 f"{len(val_files)} held-out training-split objects for validation; `drake-recon data interaction`",
+         "labels": "the paper's rule with the cup's sealability" if config.labels == "rule" else
+                   "Where2Act-style: executed pulls of a free-floating cup in Drake, success 0/1",
+         "command": f"drake-recon train interaction --data {config.data} --labels {config.labels} --out {shown(out)} "
+                    f"--epochs-critic {config.epochs_critic} --epochs-joint {config.epochs_joint}",
+         "loss_weights": "critic 1, proposal 1, interactability 50",
+         "interactability_target": "the critic's mean around the proposal (the paper's)" if map_target == "critic"
+                                   else "the best labelled pull at the point"},
+        net, config, history, wall, log_path)
     say(f"{publish(net, out, card)} after {wall / 60:.1f} min")
     return card

@@ -32,7 +32,7 @@ from drake_recon.metrics import mean_iou, segmentation_accuracy
 from perception.object_datasets import split_files
 from perception.segmentation_data import END_CLASSES, START_CLASSES, MotionNoise, ScanPair, make_pair
 from perception.segmentation_net import SegmentationNet, SegmentationNetConfig
-from perception.weights import publish, shown, training_time
+from perception.weights import model_card, publish, shown
 
 MODEL_FILES = {"full": "segmentation.pt", "wo_motion": "segmentation_wo_motion.pt", "baseline": "segmentation_baseline.pt"}
 
@@ -179,28 +179,21 @@ def train(config: SegTrainConfig, quiet: bool = False) -> dict:
                 history.append({"epoch": epoch, **m})
                 say(f"epoch {epoch + 1}: " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))
     wall = time.perf_counter() - t0
-    metrics = {k: v for k, v in (history[-1] if history else {}).items() if k != "epoch"}
     names = {"full": "joint encoding of both scans with the motion vector (the paper's)",
              "wo_motion": "ablation: without the motion vector", "baseline": "ablation (Seg-baseline): each scan encoded on its own"}
-    card = {
-        "name": f"Segmentation network ({config.variant})",
-        "summary": f"PointNeXt-style backbone (shared with the interaction network, plain PyTorch, CPU), {names[config.variant]}; "
-                   "labels C0 static/moving and C1 static/moving/revealed interior, trained on noisy scan pairs of the "
-                   "project's generated objects.",
-        "facts": {"data": f"{len(items)} pairs of {len(train_files)} training objects (C0 at rest or updated after another part), "
-                          f"{len(val)} pairs of {len(val_files)} held-out training-split objects for validation; "
-                          "`drake-recon data segmentation`",
-                  "motion": "ground-truth joints placed as the robot's fit places them, with 5x the fit's error "
-                            f"({MotionNoise().direction_deg} deg, {MotionNoise().position} units)",
-                  "command": f"drake-recon train segmentation --variant {config.variant} --data {config.data} "
-                             f"--out {shown(out)} --epochs {config.epochs}",
-                  "training_time": training_time(wall),
-                  "parameters": sum(p.numel() for p in net.parameters()),
-                  "loss": f"cross-entropy, {config.start_weight} start + {1 - config.start_weight:.1f} end",
-                  "log": shown(log_path)},
-        "metrics": metrics,
-        "config": {"train": dc.asdict(config), "net": dc.asdict(net.config)},
-        "history": history,
-    }
+    card = model_card(
+        f"Segmentation network ({config.variant})",
+        f"PointNeXt-style backbone (shared with the interaction network, plain PyTorch, CPU), {names[config.variant]}; "
+        "labels C0 static/moving and C1 static/moving/revealed interior, trained on noisy scan pairs of the "
+        "project's generated objects.",
+        {"data": f"{len(items)} pairs of {len(train_files)} training objects (C0 at rest or updated after another part), "
+                 f"{len(val)} pairs of {len(val_files)} held-out training-split objects for validation; "
+                 "`drake-recon data segmentation`",
+         "motion": "ground-truth joints placed as the robot's fit places them, with 5x the fit's error "
+                   f"({MotionNoise().direction_deg} deg, {MotionNoise().position} units)",
+         "command": f"drake-recon train segmentation --variant {config.variant} --data {config.data} "
+                    f"--out {shown(out)} --epochs {config.epochs}",
+         "loss": f"cross-entropy, {config.start_weight} start + {1 - config.start_weight:.1f} end"},
+        net, config, history, wall, log_path)
     say(f"{publish(net, out, card)} after {wall / 60:.1f} min")
     return card

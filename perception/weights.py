@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses as dc
 import json
 import platform
 from pathlib import Path
@@ -68,6 +69,15 @@ def check_cloud(points_norm: np.ndarray, normals: np.ndarray, network: str, slac
 
 def training_time(wall_s: float) -> str:
     return f"{wall_s / 60:.1f} min on {platform.processor() or platform.machine()} ({torch.get_num_threads()} threads, CPU)"
+
+
+def model_card(name: str, summary: str, facts: dict, net, config, history: list[dict], wall_s: float, log_path: Path) -> dict:
+    """The card every trainer writes: what, on which data, by which command, how long, and the last validation."""
+    metrics = {k: v for k, v in (history[-1] if history else {}).items() if k not in ("phase", "epoch")}
+    facts = {**facts, "training_time": training_time(wall_s), "parameters": sum(p.numel() for p in net.parameters()),
+             "log": shown(log_path)}
+    return {"name": name, "summary": summary, "facts": facts, "metrics": metrics,
+            "config": {"train": dc.asdict(config), "net": dc.asdict(net.config)}, "history": history}
 
 
 def publish(net, out: Path, card: dict) -> str:
