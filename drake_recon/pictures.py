@@ -11,6 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from perception.scanning import Scan, part_colors  # noqa: E402
+from perception.segmentation_data import END_CLASSES  # noqa: E402
 
 
 def scan_picture(scan: Scan, out: Path, title: str = "") -> None:
@@ -77,8 +78,6 @@ SEGMENT_COLORS = np.array([[0.70, 0.70, 0.70], [0.12, 0.47, 0.71], [0.95, 0.45, 
 def segmentation_picture(xyz0: np.ndarray, xyz1: np.ndarray, predicted: tuple, truth: tuple, eye: np.ndarray, out: Path,
                          title: str = "") -> None:
     """Both scans coloured by label, prediction beside ground truth (normalised frame; ``eye``: the first view)."""
-    from perception.segmentation_data import END_CLASSES
-
     fig = plt.figure(figsize=(12, 11))
     panels = [(xyz0, predicted[0], "C0 predicted"), (xyz0, truth[0], "C0 ground truth"),
               (xyz1, predicted[1], "C1 predicted"), (xyz1, truth[1], "C1 ground truth")]

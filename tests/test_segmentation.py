@@ -1,7 +1,10 @@
 """Segmentation: ground-truth pairs, the network and its ablations, the LeafSystem, the update."""
 
+import dataclasses as dc
+
 import numpy as np
 import pytest
+import torch
 from scipy.spatial.transform import Rotation
 
 from drake_recon.cli import main
@@ -72,9 +75,6 @@ def test_every_variant_labels_both_scans(pairs_data, variant):
 
 def test_motion_changes_the_full_models_output_only(pairs_data):
     pair = make_pair(pairs_data, 0, np.random.default_rng(0))
-    import dataclasses as dc
-    import torch
-
     torch.manual_seed(0)
     other = dc.replace(pair, motion=np.array([1.0, 0, 0, 0, 0, 0, 1], np.float32))
     for variant, differs in (("full", True), ("wo_motion", False)):
@@ -118,8 +118,6 @@ def test_leaf_system_matches_predict(tiny_segmentation, pairs_data):
 
 
 def test_bad_input_is_refused(tiny_segmentation, pairs_data, tmp_path, capsys):
-    import dataclasses as dc
-
     net = SegmentationNet.load(tiny_segmentation[0])
     pair = make_pair(pairs_data, 0, np.random.default_rng(0))
     with pytest.raises(InputError, match="at least"):
