@@ -73,6 +73,13 @@ def cmd_interact(args) -> None:
              oracle=args.oracle, model=Path(args.model))
 
 
+def cmd_reconstruct(args) -> None:
+    from drake_recon.reconstruct_job import ReconstructConfig, reconstruct
+
+    reconstruct(_source(args), Path(args.out), seed=args.noise_seed, oracle=args.oracle, resume=args.resume, quiet=args.quiet,
+                config=ReconstructConfig(mesher=args.mesher, replay=not args.no_replay))
+
+
 def cmd_bench(args) -> None:
     from drake_recon.bench import run_bench
 
@@ -130,6 +137,8 @@ def cmd_demo(args) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from perception.meshing import DEFAULT_MESHER, MESHERS
+
     parser = argparse.ArgumentParser(prog="drake-recon", description="Interaction-driven active 3D reconstruction on Drake")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -158,6 +167,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_interact)
+
+    p = sub.add_parser("reconstruct", help="the whole method: interact, segment, complete, mesh; writes the twin and report")
+    _object_args(p)
+    p.add_argument("--oracle", action="store_true", help="ground truth in the networks' place (upper bounds; said in the output)")
+    p.add_argument("--resume", action="store_true", help="continue a run in --out that was stopped")
+    p.add_argument("--mesher", choices=MESHERS, default=DEFAULT_MESHER)
+    p.add_argument("--noise-seed", type=int, default=0, help="seed of the depth noise and the localisation error")
+    p.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay (replay.html)")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_reconstruct)
 
     p = sub.add_parser("bench", help="measure a stage over held-out objects; writes STAGE.json and STAGE.md")
     p.add_argument("stage", choices=("scan", "robot", "interaction", "segmentation", "completion", "meshing"))

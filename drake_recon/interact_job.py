@@ -17,12 +17,14 @@ import json
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.pictures import interactability_picture
+from drake_recon.robot import ARM_JOINTS, TUCKED_ARM
 from drake_recon.objects.ground_truth import GroundTruth, PartTruth
 from drake_recon.objects.source import ObjectSource
 from drake_recon.world import Scenario, World, build_world
@@ -180,8 +182,13 @@ class Outcome:
     timing: dict = dc.field(default_factory=dict)
 
 
-def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: str) -> Outcome:
-    """Reach, seal, pull, and, when the cup travelled, fit the motion and push the part back."""
+def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: str,
+            while_open: Callable[[Outcome], Scan] | None = None) -> Outcome:
+    """Reach, seal, pull, and, when the cup travelled, fit the motion and push the part back.
+
+    ``while_open`` runs with the part left open and the cup let go (the reconstruction scans the
+    opened state there) and returns the scan it took; the robot then comes back to where it let
+    go, localises against that scan, seals again and pushes the part back."""
     entry = {"point": action.point.tolist(), "direction": action.direction.tolist(), "score": action.score}
     o = Outcome(entry)
     ta = time.perf_counter()
@@ -214,12 +221,28 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     # The first ticks carry the seal's settling, the last ones a torn-off cup: fit what is between.
     path = np.asarray(rec.cup_path)[TRIM_START:len(rec.cup_path) - (TRIM_END if "lost" in rec.reason else 0)]
     o.fit = fit_motion(path, exe.scale_norm)
+    end, (_, axis) = np.asarray(rec.cup_path[-1]), exe.cup()
+    if while_open is not None:
+        if world.suction.is_attached(exe.context):
+            exe.release_and_retreat()
+        q_back = exe.q()
+        ts = time.perf_counter()
+        opened_scan = while_open(o)
+        o.timing["open_scan_s"] = time.perf_counter() - ts
+        # Back to where it let go the way it left, straight in from behind: the planner's object is closed.
+        q_behind = exe.backed_off(q_back)
+        q_behind[[exe.scene.idx[j] for j in ARM_JOINTS]] = TUCKED_ARM
+        if not exe.move_to(q_behind) or not exe.reach_from(q_back, end, -axis, opened_scan):
+            entry["restore"] = "not restored: the robot could not reach the part again after the scan"
+            say(f"  {label}: {entry['restore']}")
     tr = time.perf_counter()
-    if not world.suction.is_attached(exe.context):  # the cup let go at the end: seal again where it left
-        _, axis = exe.cup()
-        exe.approach_and_seal(np.asarray(rec.cup_path[-1]) + 0.005 * axis, -axis)
+    if not world.suction.is_attached(exe.context) and "restore" not in entry:  # seal again where the cup left
+        exe.approach_and_seal(end + 0.005 * axis, -axis)
     if world.suction.is_attached(exe.context):
         exe.push_back(np.asarray(rec.cup_path))
+        entry.setdefault("restore", "pushed back along the recorded path")
+    else:
+        entry.setdefault("restore", "not restored: no seal where the cup had let go")
     exe.release_and_retreat()
     o.timing["restore_s"] = time.perf_counter() - tr
     o.q_after = world.joint_positions(exe.context)

@@ -148,3 +148,25 @@ def mesh_error_picture(mesh, truth: np.ndarray, out: Path, title: str = "") -> N
     fig.tight_layout()
     fig.savefig(out, dpi=100)
     plt.close(fig)
+
+
+def model_picture(meshes: list, axes: list[tuple[np.ndarray, np.ndarray, str]], out: Path, title: str = "") -> None:
+    """The final model: every part's mesh in its own colour, each fitted joint axis drawn through its
+    origin (solid for revolute, dashed for prismatic)."""
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    fig = plt.figure(figsize=(7, 7))
+    ax = fig.add_subplot(projection="3d")
+    colors = part_colors(np.arange(len(meshes)))
+    for mesh, color in zip(meshes, colors):
+        ax.add_collection3d(Poly3DCollection(mesh.vertices[mesh.faces], facecolor=(*color, 0.55), linewidths=0))
+    every = np.concatenate([m.vertices for m in meshes])
+    size = float(np.ptp(every, axis=0).max())
+    for (origin, direction, kind), color in zip(axes, colors[1:]):
+        ends = np.stack([origin - 0.4 * size * direction, origin + 0.4 * size * direction])
+        ax.plot(*ends.T, color="black", linestyle="-" if kind == "revolute" else "--", linewidth=2.5)
+        ax.scatter(*origin, color=color, s=40, edgecolors="black")
+    _equal_axes(ax, every, title or "final model with its joint axes")
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)

@@ -142,12 +142,7 @@ def make_pair(d, j: int, rng: np.random.Generator, updated_with: int | None = No
                                   ((pts0, d["points"]), (nrm0, d["normals"]), (ids0, d["part_ids"]), (int0, d["interior"])))
     pts1, nrm1, ids1, int1 = (d[k][j + 1] for k in ("points", "normals", "part_ids", "interior"))
     # Labels on the full scans (the interior C0 holds is denser there than after sampling).
-    labels0 = np.where(ids0 == part, MOVING, STATIC)
-    revealed = (ids1 != part) & int1
-    if int0.any():  # interior C0 already holds is not new
-        dist, _ = cKDTree(pts0[int0]).query(pts1[revealed], distance_upper_bound=NEW_TOLERANCE)
-        revealed[np.flatnonzero(revealed)[np.isfinite(dist)]] = False
-    labels1 = np.where(ids1 == part, MOVING, np.where(revealed, REVEALED, STATIC))
+    labels0, labels1 = pair_labels(pts0, ids0, int0, pts1, ids1, int1, part)
     # The cup's contact: a visible point of the part at rest (C1's part points only if C0 has none).
     contacts = pts0[(ids0 == part) & ~int0]
     contacts = contacts if len(contacts) else pts1[ids1 == part]
@@ -159,6 +154,18 @@ def make_pair(d, j: int, rng: np.random.Generator, updated_with: int | None = No
     motion = training_motion(d, j, contact, rng, noise or MotionNoise(0.0, 0.0))
     return ScanPair(_to_frame(T, pts0), nrm0.astype(np.float32), _to_frame(T, pts1), nrm1.astype(np.float32), motion,
                     labels0.astype(np.int64), labels1.astype(np.int64))
+
+
+def pair_labels(pts0, ids0, int0, pts1, ids1, int1, part: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ground-truth labels of a pair from the scans' part ids and interior flags: C0 moving / static;
+    C1 moving / revealed (another part's interior point that C0 holds nothing of within
+    NEW_TOLERANCE) / static."""
+    labels0 = np.where(ids0 == part, MOVING, STATIC)
+    revealed = (ids1 != part) & int1
+    if int0.any() and revealed.any():  # interior C0 already holds is not new
+        dist, _ = cKDTree(pts0[int0]).query(pts1[revealed], distance_upper_bound=NEW_TOLERANCE)
+        revealed[np.flatnonzero(revealed)[np.isfinite(dist)]] = False
+    return labels0, np.where(ids1 == part, MOVING, np.where(revealed, REVEALED, STATIC))
 
 
 def _to_frame(T: np.ndarray, p: np.ndarray) -> np.ndarray:

@@ -7,7 +7,10 @@ from pydrake.common.value import AbstractValue, Value
 from pydrake.perception import BaseField, Fields, PointCloud
 from pydrake.systems.framework import BasicVector, LeafSystem, ValueProducer
 
+from pydrake.systems.framework import Diagram, DiagramBuilder
+
 from drake_recon.errors import InputError
+from perception.completion_net import CompletionNet, complete_part
 from perception.interaction_net import InteractionNet
 from perception.segmentation_data import ScanPair
 from perception.segmentation_net import MOTION_DIM, SegmentationNet
@@ -61,6 +64,44 @@ class SegmentationSystem(LeafSystem):
             raise InputError("the segmentation system needs point clouds with normals")
         pair = ScanPair(start.xyzs().T, start.normals().T, end.xyzs().T, end.normals().T, np.asarray(self.motion.Eval(context)))
         value.set_value(self.net.predict(pair))
+
+
+class CompletionSystem(LeafSystem):
+    """A part's partial cloud (normalised frame) and its motion vector M (zeros for the static
+    body) in; the completed cloud (N, 3) and how it was made (the network, or the fallback
+    for a degenerate cloud) out. Seeded, so the same input gives the same cloud."""
+
+    def __init__(self, net: CompletionNet, seed: int = 0):
+        super().__init__()
+        self.net, self.seed = net, seed
+        self.partial = self.DeclareAbstractInputPort("partial_cloud", AbstractValue.Make(PointCloud(0)))
+        self.motion = self.DeclareVectorInputPort("motion", BasicVector(MOTION_DIM))
+        prediction = self.DeclareCacheEntry(
+            "prediction", ValueProducer(allocate=Value[object]((np.zeros((0, 3)), "")).Clone, calc=self._predict),
+            {self.input_port_ticket(p.get_index()) for p in (self.partial, self.motion)})
+        self.DeclareAbstractOutputPort("completed", lambda: Value[object](np.zeros((0, 3))),
+                                       lambda c, out: out.set_value(prediction.Eval(c)[0]), {prediction.ticket()})
+        self.DeclareAbstractOutputPort("how", lambda: Value[object](""),
+                                       lambda c, out: out.set_value(prediction.Eval(c)[1]), {prediction.ticket()})
+
+    def _predict(self, context, value) -> None:
+        partial = self.partial.Eval(context).xyzs().T
+        motion = np.asarray(self.motion.Eval(context))
+        value.set_value(complete_part(self.net, partial, motion, np.random.default_rng(self.seed)))
+
+
+def perception_diagram(interaction: InteractionNet, segmentation: SegmentationNet, completion: CompletionNet) -> Diagram:
+    """The three networks in one diagram. Inputs are exported as SYSTEM_PORT (both segmentation and
+    completion take a ``motion``), outputs under their own names."""
+    builder = DiagramBuilder()
+    for name, system in (("interaction", InteractionSystem(interaction)), ("segmentation", SegmentationSystem(segmentation)),
+                         ("completion", CompletionSystem(completion))):
+        builder.AddNamedSystem(name, system)
+        for i in range(system.num_input_ports()):
+            builder.ExportInput(system.get_input_port(i), f"{name}_{system.get_input_port(i).get_name()}")
+        for i in range(system.num_output_ports()):
+            builder.ExportOutput(system.get_output_port(i), system.get_output_port(i).get_name())
+    return builder.Build()
 
 
 def point_cloud(points: np.ndarray, normals: np.ndarray) -> PointCloud:

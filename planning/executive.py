@@ -28,6 +28,7 @@ from planning.scene import JointPath, PlanningScene
 TICK = 0.02  # s, the executive's rate (the controller runs at the plant's step)
 WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
 GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
+BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
 
 
@@ -206,15 +207,20 @@ class Executive:
         q_pre = self.place_and_reach(point, pull_dir, path_check)
         if q_pre is None:
             return False
+        return self.reach_from(q_pre, point, pull_dir, c0)
+
+    def reach_from(self, q_pre: np.ndarray, point: np.ndarray, pull_dir: np.ndarray, c_ref: Scan | None) -> bool:
+        """Drive to ``q_pre``'s base pose with the arm folded, localise against ``c_ref`` there, and
+        bring the cup to its pre-contact pose for ``point`` from where the base truly is."""
         arm = [self.scene.idx[j] for j in ARM_JOINTS]
         q_drive = q_pre.copy()
         q_drive[arm] = TUCKED_ARM  # drive with the arm folded, then reach
         if not self.move_to(q_drive):
             return False
-        if c0 is not None:
+        if c_ref is not None:
             self.look_at(point)
             self.settle(0.4)
-            self.localise(c0)
+            self.localise(c_ref)
         d = np.asarray(pull_dir, float)
         pre = point + self.config.approach_offset * d
         seed = self.q()
@@ -312,12 +318,31 @@ class Executive:
         self.settle(0.6)
         return True
 
-    def scan_object(self, n_points: int | None = None) -> Scan:
+    def rescan_object(self, c0: Scan, n_points: int | None = None) -> Scan:
+        """A scan of the object's current state taken like C0: from C0's first viewpoint (localised
+        against C0 there, so that both scans share a frame), then the two side views."""
+        eye, target = c0.camera_poses[0][:3, 3], (c0.points.min(0) + c0.points.max(0)) / 2
+        # The planner's object is closed, but the part just pulled stands open beside the arm:
+        # back straight away from it before the arm folds and the base drives.
+        self.move_to(self.backed_off(self.q()), patience=1.0)
+        if not self.drive_to_view(eye, target):
+            raise InputError("no collision-free way back to the first viewpoint for the scan of the opened state")
+        self.localise(c0)
+        return self.scan_object(n_points, look=False)
+
+    def backed_off(self, q: np.ndarray) -> np.ndarray:
+        """``q`` with the base moved BACK_OFF straight backward (away from what it faces)."""
+        q = q.copy()
+        x, y, th = q[self.base]
+        q[self.base[0]], q[self.base[1]] = x - BACK_OFF * np.cos(th), y - BACK_OFF * np.sin(th)
+        return q
+
+    def scan_object(self, n_points: int | None = None, look: bool = True) -> Scan:
         """The paper's three-view scan with the head camera: from where the robot stands, then
         from the two front sides of the box it estimates; later views are registered to the first."""
-        X_WO = self.world.X_WO
-        self.look_at(X_WO[:3, 3] + np.array([0.0, 0.0, 0.6]))
-        self.settle(0.6)
+        if look:
+            self.look_at(self.world.X_WO[:3, 3] + np.array([0.0, 0.0, 0.6]))
+            self.settle(0.6)
         first = self.capture()
         if len(first.points) < 200:
             raise InputError("empty scan: the head camera sees no object from where the robot stands")

@@ -1,0 +1,93 @@
+"""What a reconstruction is measured against: the object's ground truth, used only for figures.
+
+The loop never imports this module's answers into its decisions (the oracle mode excepted,
+which says so). ``Truth`` holds the parts' true surfaces at rest, the scans' true labels
+(looked up by point, since the loop's clouds are subsets and merges of its scans), and the
+interior samples that interior coverage is judged on. Figures follow DESIGN.md section 5
+(object's normalised frame, CD x1e3, EMD x1e2, 2,048 samples).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from drake_recon.metrics import chamfer, emd
+from drake_recon.objects.ground_truth import GroundTruth
+from perception.meshing import surface_samples
+from perception.sampling import farthest_point_indices
+from perception.scanning import Scan, Scanner
+
+EVAL_POINTS = 2048  # samples per part for CD and EMD
+COVERAGE_RADIUS = 0.01  # normalised units: an interior sample this close to the reconstruction is covered
+COVERAGE_SPACING = 0.003  # normalised units between the reconstruction's samples
+SURFACE_POINTS = 8192  # samples of each true part surface
+
+
+class Truth:
+    def __init__(self, gt: GroundTruth, object_dir, scanner: Scanner, seed: int = 0):
+        """``scanner`` is a free-camera scanner of the object with its visibility dome prepared."""
+        self.gt = gt
+        self.world = scanner.world  # the object alone, for posing the truth
+        self.T_NW = gt.T_NW_matrix
+        self.rng = np.random.default_rng(seed)
+        context = scanner.world.diagram.CreateDefaultContext()  # every part at rest
+        poses = scanner.world.link_poses(context)
+        self.meshes = []
+        for part, X_WL in zip(gt.parts, poses):
+            mesh = trimesh.util.concatenate([trimesh.load(f"{object_dir}/{m}", force="mesh") for m in part.meshes])
+            self.meshes.append(mesh.apply_transform(X_WL))
+        self.surfaces, interior = [], []
+        for k, mesh in enumerate(self.meshes):
+            points, faces = trimesh.sample.sample_surface(mesh, SURFACE_POINTS, seed=int(self.rng.integers(2**31)))
+            self.surfaces.append(np.asarray(points))
+            interior.append(scanner.interior_flags(context, points, np.full(len(points), k), mesh.face_normals[faces]))
+        self.interior = interior  # per part: which surface samples no camera sees at rest
+        self._labelled: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+        self._tree = None
+
+    # --- labels of the loop's clouds ----------------------------------------------------------
+    def add_scan(self, scan: Scan) -> None:
+        self._labelled.append((np.asarray(scan.points, float), scan.part_ids.astype(int), scan.interior.astype(bool)))
+        self._tree = None
+
+    def labels(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """True part ids and interior flags of points taken from the scans added so far."""
+        if self._tree is None:
+            self._all = [np.concatenate(a) for a in zip(*self._labelled)]
+            self._tree = cKDTree(self._all[0])
+        _, idx = self._tree.query(np.asarray(points, float))
+        return self._all[1][idx], self._all[2][idx]
+
+    # --- surfaces -------------------------------------------------------------------------------
+    def norm(self, points_world: np.ndarray) -> np.ndarray:
+        return np.asarray(points_world, float) @ self.T_NW[:3, :3].T + self.T_NW[:3, 3]
+
+    def surface_errors(self, part: int, completed: np.ndarray | None, mesh: trimesh.Trimesh | None) -> dict:
+        """E_comp and E_recon of one part (world-frame cloud and mesh), with the CD floor."""
+        truth = self.norm(self.surfaces[part])
+        gt = truth[self.rng.choice(len(truth), EVAL_POINTS, replace=False)]
+        other = truth[self.rng.choice(len(truth), EVAL_POINTS, replace=False)]
+        out = {"cd_floor": chamfer(other, gt) * 1e3}
+        if completed is not None and len(completed) >= EVAL_POINTS:
+            pred = self.norm(completed)[farthest_point_indices(completed, EVAL_POINTS, self.rng)]
+            out |= {"E_comp_cd": chamfer(pred, gt) * 1e3, "E_comp_emd": emd(pred, gt) * 1e2}
+        if mesh is not None:
+            samples = self.norm(surface_samples(mesh, EVAL_POINTS, seed=int(self.rng.integers(2**31))))
+            out |= {"E_recon_cd": chamfer(samples, gt) * 1e3, "E_recon_emd": emd(samples, gt) * 1e2}
+        return out
+
+    def interior_coverage(self, meshes: list[trimesh.Trimesh]) -> float:
+        """Share of the true interior samples within COVERAGE_RADIUS of the reconstructed meshes."""
+        inner = self.norm(np.concatenate([s[f] for s, f in zip(self.surfaces, self.interior)]))
+        if not len(inner):
+            return float("nan")
+        if not meshes:
+            return 0.0
+        # Dense enough that the samples' spacing stays well under the radius.
+        scale2 = self.gt.scale_norm ** 2
+        recon = self.norm(np.concatenate([surface_samples(m, int(np.clip(m.area * scale2 / COVERAGE_SPACING**2, 1000, 500_000)), seed=k)
+                                          for k, m in enumerate(meshes)]))
+        d, _ = cKDTree(recon).query(inner, distance_upper_bound=COVERAGE_RADIUS)
+        return float(np.mean(np.isfinite(d)))
