@@ -131,7 +131,7 @@ def _given(args, *names: str) -> dict:
 
 
 def cmd_demo(args) -> None:
-    from drake_recon.scan_job import demo
+    from drake_recon.reconstruct_job import demo
 
     demo(Path(args.out))
 

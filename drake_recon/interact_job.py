@@ -24,7 +24,6 @@ from scipy.spatial import cKDTree
 
 from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.pictures import interactability_picture
-from drake_recon.robot import ARM_JOINTS, TUCKED_ARM
 from drake_recon.objects.ground_truth import GroundTruth, PartTruth
 from drake_recon.objects.source import ObjectSource
 from drake_recon.world import Scenario, World, build_world
@@ -193,8 +192,9 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     o = Outcome(entry)
     ta = time.perf_counter()
     path_check = [action.point + action.direction * length for length in exe.config.check_lengths]
-    if not exe.reach_action(action.point, action.direction, path_check, c0):
-        entry["result"] = "unreachable: no base pose reaches the approach and the pull"
+    why = exe.reach_action(action.point, action.direction, path_check, c0)
+    if why is not None:
+        entry["result"] = f"unreachable: {why}"
         say(f"  {label}: {entry['result']}")
         return o
     body = exe.approach_and_seal(action.point, action.direction)
@@ -229,11 +229,9 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
         ts = time.perf_counter()
         opened_scan = while_open(o)
         o.timing["open_scan_s"] = time.perf_counter() - ts
-        # Back to where it let go the way it left, straight in from behind: the planner's object is closed.
-        q_behind = exe.backed_off(q_back)
-        q_behind[[exe.scene.idx[j] for j in ARM_JOINTS]] = TUCKED_ARM
-        if not exe.move_to(q_behind) or not exe.reach_from(q_back, end, -axis, opened_scan):
-            entry["restore"] = "not restored: the robot could not reach the part again after the scan"
+        why = exe.return_to(q_back, end, -axis, opened_scan)
+        if why is not None:
+            entry["restore"] = f"not restored: after the scan, {why}"
             say(f"  {label}: {entry['restore']}")
     tr = time.perf_counter()
     if not world.suction.is_attached(exe.context) and "restore" not in entry:  # seal again where the cup left

@@ -31,7 +31,7 @@ from drake_recon.errors import InputError
 from drake_recon.evaluation import Truth
 from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _drop_near, _jsonable, _mean, execute, oracle_actions
 from drake_recon.metrics import axis_errors, mean_iou, segmentation_accuracy
-from drake_recon.objects.source import ObjectSource
+from drake_recon.objects.source import DEMO_OBJECT, ObjectSource
 from drake_recon.pictures import (completion_picture, interactability_picture, mesh_error_picture, model_picture,
                                   scan_picture, segmentation_picture)
 from drake_recon.world import Scenario, build_world
@@ -98,6 +98,10 @@ class LoopState:
     """What the loop carries from one iteration to the next (and what ``resume`` reloads)."""
 
     static: Cloud  # the static cloud C0^k, updated after every reconstructed part
+    # C0's own points not yet reconstructed: the interaction map's input. The interior an opening
+    # revealed lies behind a part that is closed again, out of the cup's reach, and would only thin
+    # out the exterior's samples (and with them Count(I > T_a)).
+    exterior: Cloud
     failed: list = dc.field(default_factory=list)  # points of failed pulls
     parts: list = dc.field(default_factory=list)  # PartModel
     iterations: list = dc.field(default_factory=list)  # each iteration's record
@@ -201,7 +205,7 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
         (out / "c0").mkdir(exist_ok=True)
         c0.save(out / "c0")
         scan_picture(c0, out / "c0" / "scan.png", f"C0 of {source.describe()} (colour: true part, for the eye only)")
-        state = LoopState(static=Cloud(c0.points.astype(float), c0.normals.astype(float)))
+        state = LoopState(static=_cloud_of(c0), exterior=_cloud_of(c0))
     else:
         c0 = Scan.load(out / "c0" / "scan.npz")
         world.set_joint_positions(exe.context, state.object_q)  # the simulated world as the killed run left it
@@ -249,6 +253,21 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
     say(f"{report['n_parts_found']}/{report['n_parts_true']} parts, A_action {report['A_action']:.2f}, "
         f"E_recon CD {report['E_recon_cd']:.2f}, interior coverage {report['interior_coverage']:.2f}, twin CD "
         f"{report['twin_cd']:.2f} -> {out / 'report.html'}")
+    return report
+
+
+def demo(out: Path) -> dict:
+    """The main job: ``reconstruct`` on the embedded default object (a storage cabinet with a drawer over
+    a door and contents behind it)."""
+    category, seed = DEMO_OBJECT
+    t0 = time.perf_counter()
+    print(f"[demo] reconstructing the default object ({category} seed {seed}) into {out}", flush=True)
+    if out.exists():
+        shutil.rmtree(out)  # the demo always starts afresh; `reconstruct --resume` continues a run
+    report = reconstruct(ObjectSource(category=category, seed=seed), out)
+    print(f"[demo] done in {time.perf_counter() - t0:.0f} s: {report['n_parts_found']}/{report['n_parts_true']} parts, "
+          f"report {out / 'report.html'} (figures in {out / 'report.json'}), twin {out / 'twin' / 'twin.sdf'}, "
+          f"replay {out / 'replay.html'}", flush=True)
     return report
 
 
@@ -307,9 +326,9 @@ class _Loop:
                 if candidates:
                     return candidates[0], name
             return None, "ORACLE: every reachable part tried"
-        static = state.static
-        idx = farthest_point_indices(static.points, PAPER.n_points, self.rng)
-        pts, nrm = static.points[idx], static.normals[idx]
+        cloud = state.exterior
+        idx = farthest_point_indices(cloud.points, PAPER.n_points, self.rng)
+        pts, nrm = cloud.points[idx], cloud.normals[idx]
         I, D = self.perception.interactability(self.to_norm(pts), nrm)
         n_hot = int(np.count_nonzero(I > self.loop.selection.T_a))
         if should_stop(I, self.loop.selection):
@@ -393,7 +412,7 @@ class _Loop:
         name = f"part_{len(state.parts)}"
         self.say(f"iter {k} | completion | {name} ({o.fit.type})")
         fit = o.fit
-        merged = part_cloud(S, L0, Cloud(c1.points.astype(float), c1.normals.astype(float)), L1, fit.type, fit.origin,
+        merged = part_cloud(S, L0, _cloud_of(c1), L1, fit.type, fit.origin,
                             fit.direction, fit.range)
         completed_n, how = self.perception.complete(self.to_norm(merged.points), M, true_part=part, to_norm=self.to_norm)
         completed = self.to_world(completed_n)
@@ -404,11 +423,12 @@ class _Loop:
         self.clock("meshing", t0)
         model = PartModel(name, fit, merged, completed, how, mesh, part if part >= 0 else None)
         model.save(iter_dir)
-        completion_picture(self.to_norm(merged.points), completed_n, self.truth.norm(self.truth.surfaces[part]) if part >= 0 else completed_n,
+        completion_picture(self.to_norm(merged.points), completed_n, self.to_norm(self.truth.surfaces[part]) if part >= 0 else completed_n,
                            iter_dir / "completion.png", f"{name}: {how}")
         state.parts.append(model)
         # The update (loop step 9): the part leaves the static cloud, what its opening revealed joins it.
-        state.static = update_static(S, L0, Cloud(c1.points.astype(float), c1.normals.astype(float)), L1)
+        state.static = update_static(S, L0, _cloud_of(c1), L1)
+        state.exterior = state.exterior.subset(L0[cKDTree(S.points).query(state.exterior.points)[1]] != MOVING)
         record |= {"result": "reconstructed", "part": name, "fitted": fit.to_dict(), "completion": how,
                    "n_moving_start": n_moving, "static_points": len(state.static)}
         self.say(f"iter {k} | {name} reconstructed; the static cloud now holds {len(state.static)} points")
@@ -424,13 +444,14 @@ class _Loop:
         body.true_part = next(i for i, p in enumerate(self.gt.parts) if p.joint is None)
         (self.out / "body").mkdir(exist_ok=True)
         body.save(self.out / "body")
-        completion_picture(self.to_norm(static.points), completed_n, self.truth.norm(self.truth.surfaces[body.true_part]),
+        completion_picture(self.to_norm(static.points), completed_n, self.to_norm(self.truth.surfaces[body.true_part]),
                            self.out / "body" / "completion.png", f"static body: {how}")
         return body
 
     def save_iteration(self, state: LoopState, record: dict, k: int) -> None:
         iter_dir = self.out / f"iter_{k}"
         np.savez_compressed(iter_dir / "state.npz", static_points=state.static.points, static_normals=state.static.normals,
+                            exterior_points=state.exterior.points, exterior_normals=state.exterior.normals,
                             failed=np.asarray(state.failed, float).reshape(-1, 3))
         record["object_q"] = state.object_q
         # Written last: an iteration folder without it was cut off and is redone on resume.
@@ -442,6 +463,10 @@ def action_target(gt, c0: Scan, action: Action) -> str | None:
     i = int(np.argmin(np.linalg.norm(c0.points - action.point, axis=1)))
     k = int(c0.part_ids[i])
     return gt.parts[k].name if 0 <= k < len(gt.parts) else None
+
+
+def _cloud_of(scan: Scan) -> Cloud:
+    return Cloud(scan.points.astype(float), scan.normals.astype(float))
 
 
 def _resume(out: Path, truth: Truth, say) -> LoopState | None:
@@ -457,10 +482,11 @@ def _resume(out: Path, truth: Truth, say) -> LoopState | None:
         if int(stale.name.split("_")[1]) >= k:
             shutil.rmtree(stale)  # cut off mid-iteration: redone
     if not records:
-        d = Scan.load(out / "c0" / "scan.npz")
-        return LoopState(static=Cloud(d.points.astype(float), d.normals.astype(float)))
+        c0 = Scan.load(out / "c0" / "scan.npz")
+        return LoopState(static=_cloud_of(c0), exterior=_cloud_of(c0))
     last = np.load(out / f"iter_{k - 1}" / "state.npz")
-    state = LoopState(static=Cloud(last["static_points"], last["static_normals"]), failed=last["failed"].tolist(),
+    state = LoopState(static=Cloud(last["static_points"], last["static_normals"]),
+                      exterior=Cloud(last["exterior_points"], last["exterior_normals"]), failed=last["failed"].tolist(),
                       iterations=records, object_q=records[-1]["object_q"])
     for r in records:
         it = out / f"iter_{r['iteration']}"

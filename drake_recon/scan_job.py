@@ -1,4 +1,4 @@
-"""The scan job behind `drake-recon scan` and, for now, the demo."""
+"""The scan job behind `drake-recon scan`."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from drake_recon.config import ScanConfig
-from drake_recon.objects.source import DEMO_OBJECT, ObjectSource
+from drake_recon.objects.source import ObjectSource
 from drake_recon.pictures import scan_picture
 from drake_recon.world import Scenario, World, build_world
 from perception.scanning import Scan, Scanner
@@ -45,29 +45,3 @@ def scan_object(source: ObjectSource, out: Path, fractions: dict[str, float], no
     print(f"scanned {source.describe()}: {len(scan.points)} points, {n_int} interior, noise {'on' if noise else 'off'} "
           f"[{time.perf_counter() - t0:.1f} s] -> {out / 'scan.npz'}, {out / 'scan.png'}")
     return scan
-
-
-def demo(out: Path) -> None:
-    """For now the main job scans the default object at rest and with each part opened, then
-    lets the Fetch open its parts with actions from the interaction network until the loop's
-    termination rule fires (segmentation, completion and the twin come with later issues)."""
-    from drake_recon.interact_job import interact
-
-    category, seed = DEMO_OBJECT
-    source = ObjectSource(category=category, seed=seed)
-    t0 = time.perf_counter()
-    print(f"[demo] generating the default object ({source.describe()}) into {out / 'object'}")
-    world = open_world(source, out)
-    scanner = Scanner(world)
-    states = {"rest": {}} | {f"open_{p.name}": {p.name: 1.0} for p in world.gt.moving_parts}
-    for k, (name, fractions) in enumerate(states.items()):
-        scan = scan_state(scanner, fractions, seed=k)
-        write_scan(scan, out / name, f"{source.describe()}: {name}")
-        print(f"[demo] {name}: {len(scan.points)} points, {int(scan.interior.sum())} interior -> {out / name / 'scan.png'}")
-    print("[demo] the Fetch now opens the parts the interaction network points at (opened parts are masked by "
-          "ground-truth labels until the segmentation network lands)")
-    report = interact(ObjectSource(path=str(out / "object")), out / "interact")
-    print(f"[demo] done in {time.perf_counter() - t0:.1f} s: scans {out}/*/scan.png, interactability "
-          f"{out / 'interact' / 'interactability.png'}, robot run {out / 'interact' / 'interact.json'} "
-          f"({report['n_parts_found']}/{report['n_parts_true']} parts found, A_action {report['A_action']:.2f}), "
-          f"replay {out / 'interact' / 'replay.html'}")

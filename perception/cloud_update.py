@@ -12,11 +12,13 @@ from __future__ import annotations
 import dataclasses as dc
 
 import numpy as np
+import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from perception.segmentation_data import MOVING, REVEALED
 
 VOXEL = 0.005  # m; about the scans' point spacing on a 1 m object at 8,192 points
+OUTLIER_NEIGHBOURS, OUTLIER_RADIUS = 3, 0.04  # m; isolated points, several scan spacings from any other
 
 
 @dc.dataclass
@@ -60,8 +62,18 @@ def undo_motion(cloud: Cloud, joint_type: str, origin: np.ndarray, direction: np
     return Cloud((cloud.points - o) @ R.T + o, cloud.normals @ R.T)
 
 
+def without_outliers(cloud: Cloud) -> Cloud:
+    """Drop points with fewer than OUTLIER_NEIGHBOURS others within OUTLIER_RADIUS (Open3D). A static
+    point mislabelled moving near a hinge is carried by the inverse motion up to a metre away, and one
+    such point stretches the part's box (the completion network's frame) to a size the part does not
+    have; a statistical filter also took the sparse far side of a drawer, which the box needs."""
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
+    _, keep = pcd.remove_radius_outlier(OUTLIER_NEIGHBOURS, OUTLIER_RADIUS)
+    return cloud.subset(np.asarray(keep, int)) if len(keep) else cloud
+
+
 def part_cloud(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str, origin: np.ndarray,
                direction: np.ndarray, amount: float, voxel: float = VOXEL) -> Cloud:
-    """P0 plus P1 brought into the rest pose, de-duplicated."""
+    """P0 plus P1 brought into the rest pose, de-duplicated, outliers removed."""
     moved_back = undo_motion(c1.subset(labels1 == MOVING), joint_type, origin, direction, amount)
-    return merge(c0.subset(labels0 == MOVING), moved_back, voxel)
+    return without_outliers(merge(c0.subset(labels0 == MOVING), moved_back, voxel))

@@ -201,22 +201,25 @@ class Executive:
                     return q_pre
         return None
 
-    def reach_action(self, point: np.ndarray, pull_dir: np.ndarray, path_check, c0: Scan | None) -> bool:
+    def reach_action(self, point: np.ndarray, pull_dir: np.ndarray, path_check, c0: Scan | None) -> str | None:
         """Drive to a base pose for the action, localise against C0 there, and bring the cup to
-        its pre-contact pose from where the base truly is; False when no base pose works."""
+        its pre-contact pose from where the base truly is; returns why it could not, or None."""
         q_pre = self.place_and_reach(point, pull_dir, path_check)
         if q_pre is None:
-            return False
+            return "no base pose reaches the approach and the pull"
         return self.reach_from(q_pre, point, pull_dir, c0)
 
-    def reach_from(self, q_pre: np.ndarray, point: np.ndarray, pull_dir: np.ndarray, c_ref: Scan | None) -> bool:
-        """Drive to ``q_pre``'s base pose with the arm folded, localise against ``c_ref`` there, and
-        bring the cup to its pre-contact pose for ``point`` from where the base truly is."""
+    def reach_from(self, q_pre: np.ndarray, point: np.ndarray, pull_dir: np.ndarray, c_ref: Scan | None,
+                   fold: bool = True) -> str | None:
+        """Drive to ``q_pre``'s base pose (with the arm folded, or as it is in ``q_pre``), localise
+        against ``c_ref`` there, and bring the cup to its pre-contact pose for ``point`` from where
+        the base truly is; returns why it could not, or None."""
         arm = [self.scene.idx[j] for j in ARM_JOINTS]
         q_drive = q_pre.copy()
-        q_drive[arm] = TUCKED_ARM  # drive with the arm folded, then reach
+        if fold:
+            q_drive[arm] = TUCKED_ARM  # drive with the arm folded, then reach
         if not self.move_to(q_drive):
-            return False
+            return "no collision-free drive to the base pose"
         if c_ref is not None:
             self.look_at(point)
             self.settle(0.4)
@@ -226,15 +229,16 @@ class Executive:
         seed = self.q()
         seed[arm] = q_pre[arm]  # the planned arm posture, from where the base truly is
         q_fixed = self.scene.solve_ik(pre, -d, seed, fix_base=True, q_nominal=seed)
-        if q_fixed is None:  # from where the base truly stands the arm cannot make it
-            return False
+        if q_fixed is None:
+            return "from where the base truly stands the arm cannot reach the pre-contact pose"
         # Come in along the approach axis from farther out, so the arm does not sweep over the part.
         q_out = self.scene.solve_ik(pre + APPROACH_OUT * d, -d, q_fixed, fix_base=True, q_nominal=q_fixed)
         if q_out is not None and not self.move_to(q_out):
-            return False
+            return "no collision-free arm path to the approach"
         if not self.move_to(q_fixed):
-            return False
-        return bool(np.linalg.norm(self.cup()[0] - pre) < 0.02)
+            return "no collision-free arm path to the pre-contact pose"
+        miss = float(np.linalg.norm(self.cup()[0] - pre))
+        return None if miss < 0.02 else f"the cup stopped {100 * miss:.0f} cm short of the pre-contact pose"
 
     def _follows(self, q_start: np.ndarray, points, cup_axis: np.ndarray, max_step: float = 0.6, margin: float = 0.08) -> bool:
         """Whether the arm can follow ``points`` continuously from ``q_start`` with the base fixed:
@@ -330,12 +334,22 @@ class Executive:
         self.localise(c0)
         return self.scan_object(n_points, look=False)
 
-    def backed_off(self, q: np.ndarray) -> np.ndarray:
-        """``q`` with the base moved BACK_OFF straight backward (away from what it faces)."""
+    def backed_off(self, q: np.ndarray, fold: bool = False) -> np.ndarray:
+        """``q`` with the base moved BACK_OFF straight backward (away from what it faces), the arm folded or as it is."""
         q = q.copy()
         x, y, th = q[self.base]
         q[self.base[0]], q[self.base[1]] = x - BACK_OFF * np.cos(th), y - BACK_OFF * np.sin(th)
+        if fold:
+            q[[self.scene.idx[j] for j in ARM_JOINTS]] = TUCKED_ARM
         return q
+
+    def return_to(self, q_back: np.ndarray, point: np.ndarray, pull_dir: np.ndarray, c_ref: Scan) -> str | None:
+        """Come back to ``q_back`` (where the cup let go of an opened part) the way ``rescan_object``
+        left: to BACK_OFF behind it with the arm folded, unfold there, and drive straight in with the
+        arm as it was, so that the arm never sweeps through the open part the planner does not know of."""
+        if not self.move_to(self.backed_off(q_back, fold=True)) or not self.move_to(self.backed_off(q_back)):
+            return "no way back behind the part"
+        return self.reach_from(q_back, point, pull_dir, c_ref, fold=False)
 
     def scan_object(self, n_points: int | None = None, look: bool = True) -> Scan:
         """The paper's three-view scan with the head camera: from where the robot stands, then
