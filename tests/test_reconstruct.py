@@ -1,0 +1,103 @@
+import json
+import shutil
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+import trimesh
+
+from drake_recon.cli import main
+from drake_recon.errors import InputError
+from drake_recon.evaluation import Truth
+from drake_recon.interact_job import LoopConfig
+from drake_recon.objects.ground_truth import GroundTruth
+from drake_recon.objects.source import ObjectSource
+from drake_recon.reconstruct_job import ModelFiles, PartModel, ReconstructConfig, reconstruct
+from drake_recon.twin import check_twin, write_twin
+from perception.action_selection import SelectionConfig
+from perception.cloud_update import Cloud
+from planning.motion_fit import FittedMotion
+
+REPORT_KEYS = {"A_action", "mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end", "E_comp_cd", "E_comp_emd", "E_recon_cd",
+               "E_recon_emd", "E_mo_dir", "E_mo_pos", "interior_coverage", "twin_cd", "n_parts_true", "n_parts_found", "timing",
+               "object_source", "object_scale", "object_pose_world"}
+
+
+def _true_model(truth: Truth, k: int, joint=None, shift=0.0) -> PartModel:
+    mesh = truth.meshes[k].copy()
+    fit = None
+    if joint is not None:
+        fit = FittedMotion(joint.type, np.asarray(joint.origin_world) + shift, np.asarray(joint.direction_world), joint.upper, 0.0, np.inf)
+    pts = truth.surfaces[k]
+    return PartModel(truth.gt.parts[k].name, fit, Cloud(pts, np.zeros_like(pts)), pts, "truth", mesh, k)
+
+
+def test_a_twin_of_the_true_parts_re_simulates_onto_the_object_and_a_wrong_axis_does_not(object_dirs, scanner_of, tmp_path):
+    obj = object_dirs("storage", 4)
+    gt = GroundTruth.load(obj / "object.json")
+    truth = Truth(gt, obj, scanner_of("storage", 4, noise=False))
+    body = _true_model(truth, 0)
+    parts = [_true_model(truth, k, p.joint) for k, p in enumerate(gt.parts) if p.joint is not None]
+    write_twin(body, parts, tmp_path / "twin")
+    check = check_twin(tmp_path / "twin", parts, truth)  # strict parsing: a warning fails the load
+    floor = truth.surface_errors(0, None, None)["cd_floor"]
+    assert set(check) >= {"cd_at_0", "cd_at_50", "cd_at_100"} and check["twin_cd"] < 3 * floor
+    # The joints carry the fitted axes and limits 0 .. range, in the world frame.
+    joints = {j.get("name"): j for j in ET.parse(tmp_path / "twin" / "twin.sdf").getroot().iter("joint")}
+    door = joints["door_0_joint"]
+    assert door.get("type") == "revolute" and float(door.find("axis/limit/upper").text) == pytest.approx(gt.part("door_0").joint.upper, rel=1e-5)
+    assert len(list((tmp_path / "twin" / "meshes").glob("body_collision_*.obj"))) > 4  # decomposed, not one hull
+    # A door hinged 15 cm off its true axis swings somewhere else: the check must see it.
+    shifted = [_true_model(truth, k, p.joint, shift=np.array([0.15, 0.0, 0.0]) if p.kind == "door" else 0.0)
+               for k, p in enumerate(gt.parts) if p.joint is not None]
+    write_twin(body, shifted, tmp_path / "wrong")
+    wrong = check_twin(tmp_path / "wrong", shifted, truth)
+    assert wrong["cd_at_0"] == pytest.approx(check["cd_at_0"], rel=0.5) and wrong["cd_at_100"] > 2 * check["cd_at_100"]
+
+
+def test_a_missing_weight_file_names_its_train_command(tmp_path):
+    config = ReconstructConfig(models=ModelFiles(segmentation=tmp_path / "none.pt"))
+    with pytest.raises(InputError, match="drake-recon train segmentation"):
+        reconstruct(ObjectSource("storage", 4), tmp_path / "run", quiet=True, config=config)
+
+
+def test_reconstruct_writes_parts_twin_and_report_and_resumes_a_killed_run(tmp_path, capsys):
+    out = tmp_path / "run"
+    one = ReconstructConfig(loop=LoopConfig(SelectionConfig(T_a=0.6), max_actions=1), replay=False)
+    first = reconstruct(ObjectSource("storage", 4), out, config=one)
+    assert REPORT_KEYS <= set(first) and first["oracle"] is False and first["n_parts_true"] == 2
+    assert first["n_parts_found"] == 1 and first["A_action"] == 1.0  # the first pull of the demo object opens a part
+    assert first["mIoU_start"] > 0.9 and first["twin"]["cd_at_100"] < 10
+    record = json.loads((out / "iter_0" / "iteration.json").read_text())
+    assert record["result"] == "reconstructed" and (out / "iter_0" / f"{record['part']}.obj").is_file()
+    assert (out / "twin" / "twin.sdf").is_file() and (out / "twin" / "twin.urdf").is_file()
+    assert (out / "report.html").stat().st_size > 100_000 and (out / "model.png").is_file()
+    # Without --resume an earlier run is not overwritten.
+    with pytest.raises(InputError, match="--resume"):
+        reconstruct(ObjectSource("storage", 4), out, config=one, quiet=True)
+    # Killed during the second iteration: its folder exists without its record.
+    (out / "iter_1").mkdir()
+    (out / "iter_1" / "interactability.png").write_bytes(b"cut off")
+    two = ReconstructConfig(loop=LoopConfig(SelectionConfig(T_a=0.6), max_actions=2), replay=False)
+    capsys.readouterr()
+    second = reconstruct(ObjectSource("storage", 4), out, resume=True, config=two)
+    assert "resuming after iteration 0" in capsys.readouterr().err
+    assert second["iterations"][0] == {**record} and len(second["iterations"]) >= 1
+    assert second["n_parts_found"] >= first["n_parts_found"]
+    assert (out / "iter_1" / "interactability.png").read_bytes() != b"cut off"
+
+
+def test_an_object_without_a_movable_part_reconstructs_its_body(tmp_path):
+    box = trimesh.creation.box((0.5, 0.6, 0.8))
+    box.apply_translation((0, 0, 0.4))
+    (tmp_path / "box").mkdir()
+    box.export(tmp_path / "box" / "box.obj")
+    urdf = tmp_path / "box" / "box.urdf"
+    urdf.write_text('<robot name="box"><link name="base"><visual><geometry><mesh filename="box.obj"/></geometry></visual>'
+                    '<collision><geometry><mesh filename="box.obj"/></geometry></collision></link></robot>')
+    assert main(["reconstruct", "--object", str(urdf), "--height", "0.8", "--no-replay", "--quiet", "--out", str(tmp_path / "run")]) == 0
+    report = json.loads((tmp_path / "run" / "report.json").read_text())
+    assert report["n_parts_true"] == 0 and report["n_parts_found"] == 0 and report["parts"] == []
+    assert np.isfinite(report["body"]["E_recon_cd"]) and report["stop_reason"].startswith(("terminated", "action limit"))
+    assert [j.get("name") for j in ET.parse(tmp_path / "run" / "twin" / "twin.sdf").getroot().iter("joint")] == ["body_weld"]
+    shutil.rmtree(tmp_path / "run")
