@@ -21,7 +21,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from drake_recon.bench_full import bench_full
 from drake_recon.config import MODELS_DIR
+from drake_recon.errors import InputError
 from drake_recon.objects.categories import CATEGORIES, generate, seeds_of, split_of
 from drake_recon.objects.export import write_object
 from drake_recon.world import Scenario, build_world
@@ -387,7 +389,6 @@ def bench_completion(split: str, per_category: int, work: Path, out: Path) -> tu
 
 def bench_meshing(split: str, per_category: int, work: Path, out: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
     """E_recon (CD x1e3, EMD x1e2 on 2,048 surface samples) of every mesher on the same completed clouds."""
-    from drake_recon.errors import InputError
     from drake_recon.metrics import chamfer, emd
     from drake_recon.pictures import mesh_error_picture
     from perception.meshing import DEFAULT_MESHER, MESHERS, mesh_cloud, surface_samples
@@ -443,14 +444,17 @@ def _median(xs) -> float:
 
 
 STAGES = {"scan": bench_scan, "robot": bench_robot, "interaction": bench_interaction, "segmentation": bench_segmentation,
-          "completion": bench_completion, "meshing": bench_meshing}
+          "completion": bench_completion, "meshing": bench_meshing, "full": bench_full}
 
 
-def run_bench(stage: str, split: str, per_category: int, out: Path) -> dict:
+def run_bench(stage: str, split: str, per_category: int, out: Path, ray: str | None = None) -> dict:
+    """``ray``: a Ray cluster's address for the stages that run whole objects in parallel (full)."""
+    if ray is not None and stage != "full":
+        raise InputError("--ray is for `bench full`")
     out.mkdir(parents=True, exist_ok=True)
     command = f"drake-recon bench {stage} --split {split} --per-category {per_category} --out {shlex.quote(str(out))}"
     with tempfile.TemporaryDirectory(prefix=f"bench_{stage}_") as work:
-        figures, rows = STAGES[stage](split, per_category, Path(work), out)
+        figures, rows = STAGES[stage](split, per_category, Path(work), out, **({"ray": ray} if ray else {}))
     figures = {"stage": stage, "split": split, "per_category_n": per_category, "command": command, **figures}
     (out / f"{stage}.json").write_text(json.dumps(figures, indent=1) + "\n")
     table = [f"# bench {stage} ({split} split, {per_category} per category)", "",

@@ -83,7 +83,7 @@ def cmd_reconstruct(args) -> None:
 def cmd_bench(args) -> None:
     from drake_recon.bench import run_bench
 
-    run_bench(args.stage, args.split, args.per_category, Path(args.out))
+    run_bench(args.stage, args.split, args.per_category, Path(args.out), ray=args.ray)
 
 
 def cmd_data(args) -> None:
@@ -180,9 +180,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_reconstruct)
 
     p = sub.add_parser("bench", help="measure a stage over held-out objects; writes STAGE.json and STAGE.md")
-    p.add_argument("stage", choices=("scan", "robot", "interaction", "segmentation", "completion", "meshing"))
+    p.add_argument("stage", choices=("scan", "robot", "interaction", "segmentation", "completion", "meshing", "full"))
     p.add_argument("--split", choices=("train", "test"), default="test")
     p.add_argument("--per-category", type=int, default=3)
+    p.add_argument("--ray", metavar="ADDRESS", help="full: run the objects on a Ray cluster instead of local worker processes")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_bench)
 

@@ -31,13 +31,14 @@ from drake_recon.errors import InputError
 from drake_recon.evaluation import Truth
 from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _drop_near, _jsonable, _mean, execute, oracle_actions
 from drake_recon.metrics import axis_errors, mean_iou, segmentation_accuracy
+from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.objects.source import DEMO_OBJECT, ObjectSource
 from drake_recon.pictures import (completion_picture, interactability_picture, mesh_error_picture, model_picture,
                                   scan_picture, segmentation_picture)
 from drake_recon.world import Scenario, build_world
 from perception.action_selection import SelectionConfig, best_candidate, should_stop
 from perception.cloud_update import Cloud, part_cloud, update_static
-from perception.completion_net import CompletionNet
+from perception.completion_net import CompletionNet, complete_part
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
 from perception.meshing import DEFAULT_MESHER, mesh_cloud
@@ -254,6 +255,20 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
         f"E_recon CD {report['E_recon_cd']:.2f}, interior coverage {report['interior_coverage']:.2f}, twin CD "
         f"{report['twin_cd']:.2f} -> {out / 'report.html'}")
     return report
+
+
+def exterior_only(run: Path) -> dict:
+    """The baseline without interaction, from a run's own C0: the whole scan completed as one body
+    (M = 0) and meshed; what a scan alone recovers of the interior."""
+    c0 = Scan.load(run / "c0" / "scan.npz")
+    gt = GroundTruth.load(run / "object" / "object.json")
+    truth = Truth(gt, run / "object", Scanner(build_world(Scenario(object_dir=str(run / "object")))))
+    T_NS = scan_frame(c0.points)
+    Ti = np.linalg.inv(T_NS)
+    completed_n, how = complete_part(CompletionNet.load(ModelFiles().completion), c0.points @ T_NS[:3, :3].T + T_NS[:3, 3],
+                                     np.zeros(7, np.float32), np.random.default_rng(0))
+    mesh = mesh_cloud(completed_n @ Ti[:3, :3].T + Ti[:3, 3])
+    return {"interior_coverage": truth.interior_coverage([mesh]), "completion": how}
 
 
 def demo(out: Path) -> dict:
