@@ -48,7 +48,7 @@ from perception.segmentation_data import END_CLASSES, MOVING, START_CLASSES, mot
 from perception.segmentation_net import SegmentationNet
 from perception.systems import perception_diagram, point_cloud
 from planning.executive import Executive
-from planning.motion_fit import FittedMotion
+from planning.motion_fit import FittedMotion, disturbed
 from planning.scene import PlanningScene
 
 MIN_MOVING_POINTS = 30  # the segmentation must find at least this many moving points in C0 to call it a part
@@ -367,9 +367,9 @@ class _Loop:
         q_before = world.joint_positions(exe.context)
         scans: list[Scan] = []
 
-        def scan_opened(_: Outcome) -> Scan:
+        def scan_opened(o: Outcome) -> Scan:
             self.say(f"iter {k} | scan | C1 of the opened state")
-            scans.append(exe.rescan_object(self.c0))
+            scans.append(exe.rescan_object(self.c0, lambda p: disturbed(o.fit, action.point, p)))
             return scans[-1]
 
         t0 = time.perf_counter()

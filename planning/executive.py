@@ -10,6 +10,7 @@ comes from the robot's own state and its head camera; ground truth is never read
 from __future__ import annotations
 
 import dataclasses as dc
+from typing import Callable
 
 import numpy as np
 import open3d as o3d
@@ -28,6 +29,7 @@ from planning.scene import JointPath, PlanningScene
 TICK = 0.02  # s, the executive's rate (the controller runs at the plant's step)
 WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
 GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
+REGISTER_ROUNDS = 2  # the scan-to-C0 registration of an opened state, restarted once (ICP from several cm off stops short; more rounds wandered on a fridge)
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
 
@@ -322,17 +324,28 @@ class Executive:
         self.settle(0.6)
         return True
 
-    def rescan_object(self, c0: Scan, n_points: int | None = None) -> Scan:
-        """A scan of the object's current state taken like C0: from C0's first viewpoint (localised
-        against C0 there, so that both scans share a frame), then the two side views."""
+    def rescan_object(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None, n_points: int | None = None) -> Scan:
+        """A scan of the object's current state taken like C0: from C0's first viewpoint, then the two
+        side views, registered to C0 so that both scans share a frame. ``moved`` marks the points that
+        may lie on the part just moved (``motion_fit.disturbed``): they differ between the states and
+        stay out of the registration (with them, an open fridge door turned the scan by degrees)."""
         eye, target = c0.camera_poses[0][:3, 3], (c0.points.min(0) + c0.points.max(0)) / 2
         # The planner's object is closed, but the part just pulled stands open beside the arm:
         # back straight away from it before the arm folds and the base drives.
         self.move_to(self.backed_off(self.q()), patience=1.0)
         if not self.drive_to_view(eye, target):
             raise InputError("no collision-free way back to the first viewpoint for the scan of the opened state")
-        self.localise(c0)
-        return self.scan_object(n_points, look=False)
+        self.localise(c0, moved)
+        scan = self.scan_object(n_points, look=False)
+        source, target = (p[~moved(p)] if moved else p for p in (scan.points, c0.points))
+        T = np.eye(4)
+        for _ in range(REGISTER_ROUNDS):  # ICP from a start several cm off stops short; restarting from its result goes on
+            step = register(source @ T[:3, :3].T + T[:3, 3], target)
+            T = step @ T
+            if np.linalg.norm(step[:2, 3]) < 1e-3 and abs(np.arctan2(step[1, 0], step[0, 0])) < 1e-3:
+                break
+        return dc.replace(scan, points=(scan.points @ T[:3, :3].T + T[:3, 3]).astype(np.float32),
+                          normals=(scan.normals @ T[:3, :3].T).astype(np.float32), camera_poses=T @ scan.camera_poses)
 
     def backed_off(self, q: np.ndarray, fold: bool = False) -> np.ndarray:
         """``q`` with the base moved BACK_OFF straight backward (away from what it faces), the arm folded or as it is."""
@@ -370,10 +383,11 @@ class Executive:
             views.append(dc.replace(view, points=view.points @ T[:3, :3].T + T[:3, 3], X_WC=T @ view.X_WC))
         return self.scanner.fuse(self.context, views, self.rng, n_points)
 
-    def localise(self, c0: Scan) -> np.ndarray:
-        """Register a head view to C0 and correct the base belief; returns the correction (dx, dy, dyaw)."""
+    def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
+        """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief;
+        returns the correction (dx, dy, dyaw)."""
         view = self.capture()
-        T = register(view.points, c0.points)  # believed frame -> C0's frame
+        T = register(*(p[~moved(p)] if moved else p for p in (view.points, c0.points)))  # believed frame -> C0's frame
         q_b = self.q()[self.base]
         p = T[:3, :3] @ np.array([q_b[0], q_b[1], 0.0]) + T[:3, 3]
         correction = np.array([p[0] - q_b[0], p[1] - q_b[1], np.arctan2(T[1, 0], T[0, 0])])

@@ -14,6 +14,7 @@ from scipy.optimize import least_squares
 
 from drake_recon.config import PAPER
 
+PRISMATIC_CLEAR = 0.015  # m; a drawer's points stand this far in front of where the cup first held it once it moved
 CIRCLE_GAIN = 0.25  # the circle's residual must be below this share of the line's (a 28 cm drawer pull that bowed
 # 9 mm passed at 0.5; door arcs of 20 degrees measure below 0.15)
 
@@ -89,3 +90,24 @@ def _fit_circle(p: np.ndarray) -> FittedMotion | None:
     off = (p - c) @ n
     rms = float(np.sqrt(np.mean(res**2 + off**2)))
     return FittedMotion("revolute", center, axis, float(abs(angles[-1])), rms, float(abs(radius)))
+
+
+def disturbed(fit: FittedMotion, start: np.ndarray, points: np.ndarray, margin: float = 0.1,
+              margin_deg: float = 15.0) -> np.ndarray:
+    """Points that may belong to the moved part in either state, from the fit alone: for a door the
+    sector it swept around its axis (out to 1.3 times the contact's radius, the cup holds near the
+    free edge), for a drawer whatever stands in front of where the cup first held it."""
+    p = np.asarray(points, float)
+    a = fit.direction / np.linalg.norm(fit.direction)
+    if fit.type == "prismatic":
+        return (p - start) @ a > PRISMATIC_CLEAR
+    w0 = start - fit.origin
+    u0 = w0 - np.dot(w0, a) * a
+    r_c = float(np.linalg.norm(u0))
+    u0 /= max(r_c, 1e-9)
+    w = p - fit.origin
+    v = w - np.outer(w @ a, a)
+    r = np.linalg.norm(v, axis=1)
+    phi = np.arctan2(np.cross(u0, v) @ a, v @ u0)
+    m = np.deg2rad(margin_deg)
+    return (r < 1.3 * r_c + margin) & (phi > -m) & (phi < fit.range + m)
