@@ -174,8 +174,8 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
 
     networks = None if oracle else Perception(config.models)
     t0 = time.perf_counter()
-    object_dir, gt = source.materialise(out / "object") if not (resume and (out / "object" / "object.json").is_file()) else \
-        ObjectSource(path=str(out / "object")).materialise(out / "object")
+    written = out / "object"
+    object_dir, gt = (ObjectSource(path=str(written)) if resume and (written / "object.json").is_file() else source).materialise(written)
     say(("ORACLE MODE: actions, segmentation labels and part surfaces come from GROUND TRUTH; " if oracle else
          "networks: interaction, segmentation, completion (ground truth only measures); ") + source.describe())
     free = Scanner(build_world(Scenario(object_dir=str(object_dir))))
@@ -243,7 +243,7 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
     t0 = time.perf_counter()
     say("evaluation | re-simulating the twin against the object, figures against ground truth")
     twin_check = check_twin(twin_dir, state.parts, truth)
-    report = _report(source, gt, truth, state, body, stop, loop, oracle, config, twin_check, timing)
+    report = _report(source, out, gt, truth, state, body, stop, loop, oracle, config, twin_check)
     _pictures(out, truth, state, body)
     clock("evaluation", t0)
     report["timing"] = {k: round(v, 2) for k, v in timing.items()} | {"total_s": round(time.perf_counter() - t_start, 2)}
@@ -531,8 +531,8 @@ def _pictures(out: Path, truth: Truth, state: LoopState, body: PartModel) -> Non
                   out / "model.png", f"final model: body and {len(state.parts)} parts with their fitted axes")
 
 
-def _report(source, gt, truth: Truth, state: LoopState, body: PartModel, stop: str, loop: LoopConfig, oracle: bool,
-            config: ReconstructConfig, twin_check: dict, timing: dict) -> dict:
+def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartModel, stop: str, loop: LoopConfig, oracle: bool,
+            config: ReconstructConfig, twin_check: dict) -> dict:
     moving = [p for p in gt.parts if p.joint is not None]
     n_true = sum(1 for p in moving if not p.behind)
     found = {p.true_part for p in state.parts if p.true_part is not None}
@@ -556,9 +556,10 @@ def _report(source, gt, truth: Truth, state: LoopState, body: PartModel, stop: s
         "note": "ORACLE: actions, segmentation labels and part surfaces came from ground truth" if oracle else
                 "actions, labels and completions came from the networks; ground truth only measured them",
         "object": source.describe(),
-        "object_source": str(Path(gt.source).resolve()) if gt.source and Path(gt.source).exists() else gt.source,
+        # The imported file, or for a generated object the SDF the run wrote (the generator's seed in "object").
+        "object_source": gt.source if gt.source != "generated" else str((out / "object" / "object.sdf").resolve()),
         "object_scale": gt.object_scale,
-        "object_pose_world": gt.X_WO,
+        "object_pose_world": gt.source_pose_world,
         "A_action": len(found) / n_actions if n_actions else 0.0,
         "n_actions": n_actions,
         "n_parts_true": n_true,

@@ -59,6 +59,12 @@ class GroundTruth:
     T_NW: list[list[float]]  # world -> normalised frame
     bounds_world: list[list[float]]
     parts: list[PartTruth]
+    X_OS: list[list[float]] = dc.field(default_factory=lambda: np.eye(4).tolist())  # source file -> object frame, scale excluded
+
+    @property
+    def source_pose_world(self) -> np.ndarray:
+        """The source file's frame -> the world (4x4, scale excluded: points are scaled by object_scale first)."""
+        return np.asarray(self.X_WO) @ np.asarray(self.X_OS)
 
     def part(self, name: str) -> PartTruth:
         for p in self.parts:
@@ -121,7 +127,7 @@ def ground_truth_of(obj: ArticulatedObject, mesh_files: dict[str, list[str]], sp
         parts.append(PartTruth(name=p.name, link=p.name, kind=p.kind, meshes=mesh_files[p.name], joint=jt, behind=p.behind))
     return GroundTruth(format=FORMAT, category=obj.category, seed=obj.seed, split=split, variant=obj.variant, source=obj.source,
                        object_scale=_f(obj.scale), X_WO=[_r(r) for r in X_WO], T_NW=[_r(r) for r in T_NW],
-                       bounds_world=[_r(cw.min(0)), _r(cw.max(0))], parts=parts)
+                       bounds_world=[_r(cw.min(0)), _r(cw.max(0))], parts=parts, X_OS=[_r(r) for r in np.asarray(obj.X_OS, float)])
 
 
 def _f(x) -> float:

@@ -114,7 +114,9 @@ def import_object(path: str | Path, height: float | None = None, category: str |
         parts.append(Part(name, kind, {}, BODY_COLOR if name == "body" else PART_COLORS[(k - 1) % len(PART_COLORS)], joint, meshes=pieces))
     if not any(p.is_moving for p in parts):
         warnings.warn(f"{path} has no movable joint: the object loads as one static body", NoMovablePartWarning, stacklevel=2)
-    return ArticulatedObject(category=category or "imported", seed=None, parts=parts, source=str(path.resolve()), scale=s)
+    X_OS = np.eye(4)
+    X_OS[:3, :3], X_OS[:3, 3] = R[:3, :3], shift
+    return ArticulatedObject(category=category or "imported", seed=None, parts=parts, source=str(path.resolve()), scale=s, X_OS=X_OS)
 
 
 def _check_file(path: Path) -> None:

@@ -96,6 +96,8 @@ class ArticulatedObject:
     # applied on import (1 for generated objects).
     X_WO: np.ndarray = dc.field(default_factory=lambda: np.eye(4))
     scale: float = 1.0
+    # Imported objects: the source file's frame -> the object frame, rigid (the scale applies first).
+    X_OS: np.ndarray = dc.field(default_factory=lambda: np.eye(4))
 
     def part(self, name: str) -> Part:
         for p in self.parts:
