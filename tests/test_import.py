@@ -74,3 +74,23 @@ def test_missing_file_and_wrong_suffix(tmp_path):
         import_object(tmp_path / "nothing.urdf")
     with pytest.raises(InputError, match=".urdf or .sdf"):
         import_object(_write(tmp_path, "x", "model.obj"))
+
+
+def test_the_source_files_frame_maps_to_the_world_through_object_pose_world(tmp_path):
+    """A point of the file, scaled by object_scale and moved by source_pose_world, lands where the
+    import put it: checked on the door's hinge, read from the URDF by Drake independently."""
+    from pydrake.multibody.parsing import Parser
+    from pydrake.multibody.plant import MultibodyPlant
+
+    assert main(["generate", "--object", str(FIXTURE), "--category", "storage", "--height", "1.3", "--out", str(tmp_path / "o")]) == 0
+    gt = GroundTruth.load(tmp_path / "o" / "object.json")
+    plant = MultibodyPlant(0.0)
+    Parser(plant).AddModels(str(FIXTURE))
+    plant.Finalize()
+    context = plant.CreateDefaultContext()
+    door = next(p for p in gt.parts if p.kind == "door")
+    joint = next(plant.get_joint(j) for j in plant.GetJointIndices() if plant.get_joint(j).child_body().name() == door.name)
+    hinge_file = joint.frame_on_child().CalcPoseInWorld(context).translation()
+    X = gt.source_pose_world
+    assert X @ np.append(gt.object_scale * hinge_file, 1.0) == pytest.approx(np.append(door.joint.origin_world, 1.0), abs=1e-6)
+    assert np.allclose(X[:3, :3] @ X[:3, :3].T, np.eye(3))  # rigid: the scale is object_scale's alone
