@@ -234,13 +234,13 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
             entry["restore"] = f"not restored: after the scan, {why}"
             say(f"  {label}: {entry['restore']}")
     tr = time.perf_counter()
-    if not world.suction.is_attached(exe.context) and "restore" not in entry:  # seal again where the cup left
-        exe.approach_and_seal(end + 0.005 * axis, -axis)
-    if world.suction.is_attached(exe.context):
+    if "restore" not in entry:
+        if not world.suction.is_attached(exe.context):  # seal again where the cup left
+            exe.approach_and_seal(end + 0.005 * axis, -axis)
+        # Pushing a part shut needs no seal: the cup presses on the face it pulled.
+        sealed = world.suction.is_attached(exe.context)
         exe.push_back(np.asarray(rec.cup_path))
-        entry.setdefault("restore", "pushed back along the recorded path")
-    else:
-        entry.setdefault("restore", "not restored: no seal where the cup had let go")
+        entry["restore"] = "pushed back along the recorded path" + ("" if sealed else " by contact (the cup did not seal)")
     exe.release_and_retreat()
     o.timing["restore_s"] = time.perf_counter() - tr
     o.q_after = world.joint_positions(exe.context)

@@ -417,8 +417,13 @@ class _Loop:
         self.clock("segmentation", t0)
         n_moving = int(np.count_nonzero(l0 == MOVING))
         if n_moving < MIN_MOVING_POINTS:
+            # The cup moved along a fitted path, yet C1 shows nothing moved: the part swung back when
+            # let go (a bottom-hinged door below its balance angle does). Pulling it again would end the
+            # same way, so the region it swept leaves the map's input, as a reconstructed part does.
             state.failed.append(action.point.tolist())
-            record["result"] = f"no part: the segmentation found {n_moving} moving points in C0 (at least {MIN_MOVING_POINTS})"
+            state.exterior = state.exterior.subset(~disturbed(o.fit, action.point, state.exterior.points))
+            record["result"] = (f"no part: the segmentation found {n_moving} moving points in C0 (at least {MIN_MOVING_POINTS}); "
+                                "the part moved but did not stay open, and the region it swept is left out of the map")
             self.say(f"iter {k} | {record['result']}")
             return record
 
