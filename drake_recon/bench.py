@@ -185,7 +185,7 @@ def bench_interaction(split: str, per_category: int, work: Path, out: Path) -> t
             figures.update({"A_action_where2act": summary["A_action"], "termination_exact_where2act": summary["termination_exact"],
                             "parts_found_share_where2act": summary["parts_found_share"], "where2act": summary})
     figures["executor"] = "the Fetch (robot issue): base placement, IK, compliant pull, restore"
-    figures["masking"] = "opened parts masked out of the cloud by ground-truth part labels until segmentation joins the robot's loop"
+    figures["masking"] = "opened parts masked out of the cloud by ground-truth part labels (the interaction alone; bench full runs the loop with segmentation)"
     for job, _ in runs:  # one picture per category: the first object's first map, with the chosen action
         src = Path(job.work) / job.name / "interactability.png"
         dst = out / f"interaction_{job.category}_{Path(job.model).stem}.png"
@@ -203,7 +203,7 @@ def bench_interaction(split: str, per_category: int, work: Path, out: Path) -> t
     rows += [(f"{c}: A_action rule / where2act (found/true, actions)",
               f"{v['A_action']:.2f} / {figures['where2act']['per_category'][c]['A_action']:.2f} ({v['parts_found']}/{v['parts_true']}, "
               f"{v['actions']})", f"{PAPER_A_ACTION[c]:.2f}", "") for c, v in figures["per_category"].items()]
-    rows.append(("masking", "ground-truth part labels (segmentation joins the loop: issue 7)", "", ""))
+    rows.append(("masking", "ground-truth part labels (bench full: the loop with segmentation)", "", ""))
     return figures, rows
 
 

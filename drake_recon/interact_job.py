@@ -5,9 +5,9 @@ the scan alone and the loop runs until the paper's termination rule fires. ``--o
 reads ground truth for one thing only: which point to pull on each part and in which
 direction (the best rule-based score of DESIGN.md section 6). Everything else (placement,
 reach, pull, stop, fit, restore) is the robot's own work; ground truth comes back only to
-evaluate, and, in network mode until segmentation runs inside this loop (it needs a scan of
-the opened state, issue 7), to mask an opened part's points out of the cloud (said in the
-output).
+evaluate, and, in network mode, to mask an opened part's points out of the cloud (said in
+the output): this job takes no scan of the opened state. ``reconstruct_job`` runs the loop
+with that scan and the segmentation network instead, through ``execute`` below.
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
         say(f"ORACLE MODE: actions are chosen from ground truth (part labels and joints); {source.describe()}")
     else:
         say(f"actions from the interaction network ({model.name}); opened parts are masked by GROUND-TRUTH part labels "
-            f"until segmentation runs inside this loop; {source.describe()}")
+            f"(`reconstruct` segments them instead); {source.describe()}")
     rng = np.random.default_rng(seed)
 
     # Ground-truth interior flags need the visibility dome, which only a free camera can fly.
@@ -148,7 +148,7 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
         "actions_from": "ground truth (ORACLE)" if oracle else f"interaction network {model}",
         "cup_model": cup,
         "note": "ORACLE: action points and directions were chosen from ground truth" if oracle else
-                "opened parts were masked out of the cloud by ground-truth part labels (segmentation joins this loop with issue 7)",
+                "opened parts were masked out of the cloud by ground-truth part labels (reconstruct segments them instead)",
         "object": source.describe(),
         "n_parts": len(results),
         "success_rate": len(ok) / len(done) if done else 0.0,
@@ -342,7 +342,7 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS:
             failed.append(action.point)
             continue
         if name and share[name] > 0.01:
-            masked |= c0.part_ids == moving[name]  # GROUND-TRUTH mask until segmentation joins the loop (issue 7)
+            masked |= c0.part_ids == moving[name]  # GROUND-TRUTH mask: this job scans no opened state
             if o.entry["opened_part"] and name not in found:
                 found[name] = _fitted_part(gt, gt.parts[moving[name]], [o.entry], o, t0)
                 say(f"  found {name} ({len(found)} parts so far)")
