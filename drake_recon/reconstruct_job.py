@@ -164,7 +164,7 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
     config = config or ReconstructConfig()
     t_start = time.perf_counter()
     say = (lambda *_: None) if quiet else (lambda m: print(f"[reconstruct] {m}", file=sys.stderr, flush=True))
-    if out.exists() and not resume and any(out.glob("iter_*")):
+    if not resume and ((out / "c0").is_dir() or any(out.glob("iter_*"))):
         raise InputError(f"{out} holds an earlier run; pass --resume to continue it or choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     timing: dict[str, float] = {}
