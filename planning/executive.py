@@ -29,6 +29,7 @@ from planning.scene import JointPath, PlanningScene
 TICK = 0.02  # s, the executive's rate (the controller runs at the plant's step)
 WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
 GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
+MAX_SHIFT, MAX_YAW_DEG = 0.3, 5.0  # m, deg: far beyond the odometry's 3 cm and 1 degree (several sigma, about the world origin)
 REGISTER_ROUNDS = 2  # the scan-to-C0 registration of an opened state, restarted once (ICP from several cm off stops short; more rounds wandered on a fridge)
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
@@ -482,7 +483,9 @@ class Executive:
 
 
 def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06) -> np.ndarray:
-    """Point-to-plane ICP (Open3D) of ``source`` onto ``target``, kept planar (x, y, yaw): 4x4."""
+    """Point-to-plane ICP (Open3D) of ``source`` onto ``target``, kept planar (x, y, yaw): 4x4. A result
+    beyond what odometry can be off (MAX_SHIFT, MAX_YAW_DEG) is ICP sliding along a box's faces, and
+    the identity is returned instead (an opened microwave's scan came back turned by 25 degrees)."""
     src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source, float)))
     tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(target, float)))
     src, tgt = src.voxel_down_sample(0.005), tgt.voxel_down_sample(0.005)
@@ -494,6 +497,8 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06)
             src, tgt, dist, T, o3d.pipelines.registration.TransformationEstimationPointToPlane(), criteria).transformation
         yaw = np.arctan2(T[1, 0], T[0, 0])
         T = _planar(np.array([T[0, 3], T[1, 3], yaw]))
+    if np.linalg.norm(T[:2, 3]) > MAX_SHIFT or abs(np.degrees(yaw)) > MAX_YAW_DEG:
+        return np.eye(4)
     return T
 
 
