@@ -50,3 +50,15 @@ def test_axis_errors_of_known_lines():
     assert e["E_mo_dir"] == pytest.approx((1 - np.cos(0.01)) * 100)
     assert e["E_mo_pos"] == pytest.approx(0.1 * 2.0 * 100, rel=1e-3)
     assert "E_mo_pos" not in axis_errors([0, 0, 0], [1, 0, 0], [0, 0, 0], [1, 0, 0], False, 1.0)
+
+
+def test_the_swept_region_holds_the_open_and_closed_door_and_not_the_far_side():
+    from planning.motion_fit import FittedMotion, disturbed
+
+    fit = FittedMotion("revolute", np.zeros(3), np.array([0.0, 0.0, 1.0]), np.pi / 2, 0.0, 0.4)
+    start = np.array([0.4, 0.0, 0.5])  # the cup near the free edge of a 0.45 m door, closed along +x
+    closed, opened = np.array([0.3, 0.0, 0.2]), np.array([0.0, 0.3, 1.0])
+    behind_hinge, far = np.array([-0.3, -0.1, 0.5]), np.array([1.2, 0.0, 0.5])
+    assert disturbed(fit, start, np.stack([closed, opened, behind_hinge, far])).tolist() == [True, True, False, False]
+    drawer = FittedMotion("prismatic", start, np.array([1.0, 0.0, 0.0]), 0.3, 0.0, np.inf)
+    assert disturbed(drawer, start, np.stack([start + [0.2, 0, 0], start + [0.005, 0.3, 0], start - [0.1, 0, 0]])).tolist() == [True, False, False]

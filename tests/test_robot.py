@@ -77,3 +77,10 @@ def test_registration_recovers_a_planar_pose_error(scanner_of):
     T = register(moved, scan.points)
     back = T @ truth
     assert np.linalg.norm(back[:2, 3]) < 0.004 and abs(np.arctan2(back[1, 0], back[0, 0])) < np.deg2rad(0.3)
+
+
+def test_registration_refuses_a_pose_jump_odometry_cannot_make(scanner_of):
+    scan, _ = scan_with(scanner_of("refrigerator", 1), {})
+    turned = _planar(np.array([0.0, 0.0, np.deg2rad(25.0)]))
+    T = register(scan.points @ turned[:3, :3].T, scan.points, max_distance=0.6)  # wide enough to find the turn
+    assert np.allclose(T, np.eye(4))
