@@ -46,7 +46,8 @@ class FullJob:
 
 def run_one(job: FullJob) -> tuple[FullJob, dict]:
     from drake_recon.objects.source import ObjectSource
-    from drake_recon.reconstruct_job import ReconstructConfig, exterior_only, reconstruct
+    from drake_recon.reconstruct_job import exterior_only, reconstruct
+    from drake_recon.reconstruction import ReconstructConfig
 
     out = Path(job.out) / job.name
     report = reconstruct(ObjectSource(category=job.category, seed=job.seed), out, seed=job.seed, oracle=job.oracle,

@@ -74,7 +74,8 @@ def cmd_interact(args) -> None:
 
 
 def cmd_reconstruct(args) -> None:
-    from drake_recon.reconstruct_job import ReconstructConfig, reconstruct
+    from drake_recon.reconstruct_job import reconstruct
+    from drake_recon.reconstruction import ReconstructConfig
 
     reconstruct(_source(args), Path(args.out), seed=args.noise_seed, oracle=args.oracle, resume=args.resume, quiet=args.quiet,
                 config=ReconstructConfig(mesher=args.mesher, replay=not args.no_replay))

@@ -1,21 +1,20 @@
 """`drake-recon reconstruct`: the whole method on the Drake simulation (DESIGN.md section 1).
 
-Scan C0; then, until Count(I > T_a) < T_c: the interactability map of the static cloud, the
-best candidate, base placement and the compliant pull, the motion fit, the scan C1 of the
-opened state, the segmentation of (static cloud, C1, M), the part's merged cloud completed
-and meshed, the part pushed back, and the static cloud updated (C0 <- C0 - P0 + P1_interior,
-which masks the part out of the next map). Last, the static body is completed (M = 0) and
-meshed, and the parts and their fitted joints are written as an articulated twin.
+Scan C0; then the iterations of ``reconstruction.Loop`` until Count(I > T_a) < T_c (the map
+of C0's not yet reconstructed points, the best candidate, placement and the compliant pull,
+the fit, the scan C1 of the opened state, segmentation, the part completed and meshed, the
+part pushed back, the static cloud updated C0 <- C0 - P0 + P1_interior). Last, the static
+body is completed (M = 0) and meshed, the parts and their fitted joints are written as an
+articulated twin, and the run is measured and reported.
 
-The networks run as LeafSystems of one perception diagram. Ground truth is read only to
-measure (``Truth``), except under ``--oracle``, which takes actions, labels and part
-surfaces from it and says so. Every iteration writes ``DIR/iter_K/`` as it ends; ``resume``
-reloads them and goes on from the first iteration not written.
+Ground truth is read only to measure (``Truth``), except under ``--oracle``, which takes
+actions, labels and part surfaces from it and says so. Every iteration writes
+``DIR/iter_K/`` as it ends; ``resume`` reloads them and goes on from the first iteration
+not written.
 """
 
 from __future__ import annotations
 
-import dataclasses as dc
 import json
 import shutil
 import sys
@@ -23,140 +22,25 @@ import time
 from pathlib import Path
 
 import numpy as np
-import trimesh
-from scipy.spatial import cKDTree
 
-from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
 from drake_recon.evaluation import Truth
-from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _drop_near, _jsonable, _mean, execute, oracle_actions
-from drake_recon.metrics import axis_errors, mean_iou, segmentation_accuracy
+from drake_recon.interact_job import LoopConfig, _jsonable, _mean
+from drake_recon.metrics import axis_errors
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.objects.source import DEMO_OBJECT, ObjectSource
-from drake_recon.pictures import (completion_picture, interactability_picture, mesh_error_picture, model_picture,
-                                  scan_picture, segmentation_picture)
+from drake_recon.pictures import mesh_error_picture, model_picture, scan_picture
+from drake_recon.reconstruction import Loop, LoopState, ModelFiles, OraclePerception, PartModel, Perception, ReconstructConfig, cloud_of
 from drake_recon.world import Scenario, build_world
-from perception.action_selection import SelectionConfig, best_candidate, should_stop
-from perception.cloud_update import Cloud, part_cloud, update_static
+from perception.action_selection import SelectionConfig
+from perception.cloud_update import Cloud
 from perception.completion_net import CompletionNet, complete_part
 from perception.interaction_data import scan_frame
-from perception.interaction_net import InteractionNet
-from perception.meshing import DEFAULT_MESHER, mesh_cloud
-from perception.sampling import farthest_point_indices
+from perception.meshing import mesh_cloud
 from perception.scanning import Scan, Scanner
-from perception.segmentation_data import END_CLASSES, MOVING, START_CLASSES, motion_vector, pair_labels
-from perception.segmentation_net import SegmentationNet
-from perception.systems import perception_diagram, point_cloud
 from planning.executive import Executive
-from planning.motion_fit import FittedMotion, disturbed
+from planning.motion_fit import FittedMotion
 from planning.scene import PlanningScene
-
-MIN_MOVING_POINTS = 30  # the segmentation must find at least this many moving points in C0 to call it a part
-
-
-@dc.dataclass
-class ModelFiles:
-    interaction: Path = MODELS_DIR / "interaction.pt"
-    segmentation: Path = MODELS_DIR / "segmentation.pt"
-    completion: Path = MODELS_DIR / "completion.pt"
-
-
-@dc.dataclass
-class ReconstructConfig:
-    models: ModelFiles = dc.field(default_factory=ModelFiles)
-    loop: LoopConfig | None = None  # None: T_a calibrated in the interaction model's card
-    mesher: str = DEFAULT_MESHER
-    cup: str = "force"
-    replay: bool = True
-
-
-@dc.dataclass
-class PartModel:
-    """One reconstructed part: its fitted joint, merged partial cloud, completed cloud and mesh (world frame)."""
-
-    name: str
-    motion: FittedMotion | None  # None for the static body
-    partial: Cloud
-    completed: np.ndarray
-    how: str
-    mesh: trimesh.Trimesh
-    true_part: int | None = None  # evaluation: the ground-truth part the action opened
-
-    def save(self, out: Path) -> None:
-        np.savez_compressed(out / f"{self.name}.npz", partial_points=self.partial.points, partial_normals=self.partial.normals,
-                            completed=self.completed)
-        self.mesh.export(out / f"{self.name}.obj")
-
-    @staticmethod
-    def load(out: Path, name: str, motion: FittedMotion | None, how: str, true_part: int | None) -> "PartModel":
-        d = np.load(out / f"{name}.npz")
-        mesh = trimesh.load(out / f"{name}.obj", force="mesh", process=False)
-        return PartModel(name, motion, Cloud(d["partial_points"], d["partial_normals"]), d["completed"], how, mesh, true_part)
-
-
-@dc.dataclass
-class LoopState:
-    """What the loop carries from one iteration to the next (and what ``resume`` reloads)."""
-
-    static: Cloud  # the static cloud C0^k, updated after every reconstructed part
-    # C0's own points not yet reconstructed: the interaction map's input. The interior an opening
-    # revealed lies behind a part that is closed again, out of the cup's reach, and would only thin
-    # out the exterior's samples (and with them Count(I > T_a)).
-    exterior: Cloud
-    failed: list = dc.field(default_factory=list)  # points of failed pulls
-    parts: list = dc.field(default_factory=list)  # PartModel
-    iterations: list = dc.field(default_factory=list)  # each iteration's record
-    object_q: dict = dc.field(default_factory=dict)  # the simulated object's joints at the end (to resume the world)
-
-
-class Perception:
-    """The three networks behind one perception diagram (loop steps 2, 7, 8)."""
-
-    oracle = False
-
-    def __init__(self, models: ModelFiles):
-        # Loaded before the minutes of set-up, so a missing weight file fails at once.
-        self.interaction = InteractionNet.load(models.interaction)
-        segmentation, completion = SegmentationNet.load(models.segmentation), CompletionNet.load(models.completion)
-        self.diagram = perception_diagram(self.interaction, segmentation, completion)
-        self.context = self.diagram.CreateDefaultContext()
-
-    def _fix(self, port: str, value) -> None:
-        self.diagram.GetInputPort(port).FixValue(self.context, value)
-
-    def _out(self, port: str):
-        return self.diagram.GetOutputPort(port).Eval(self.context)
-
-    def interactability(self, points_n: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        self._fix("interaction_point_cloud", point_cloud(points_n, normals))
-        return self._out("interactability"), self._out("directions")
-
-    def segment(self, start_n, start_normals, end_n, end_normals, motion: np.ndarray, **_) -> tuple[np.ndarray, np.ndarray]:
-        self._fix("segmentation_start_cloud", point_cloud(start_n, start_normals))
-        self._fix("segmentation_end_cloud", point_cloud(end_n, end_normals))
-        self._fix("segmentation_motion", motion)
-        return self._out("start_labels"), self._out("end_labels")
-
-    def complete(self, partial_n: np.ndarray, motion: np.ndarray, **_) -> tuple[np.ndarray, str]:
-        self._fix("completion_partial_cloud", point_cloud(partial_n, np.zeros_like(partial_n)))
-        self._fix("completion_motion", motion)
-        return self._out("completed"), self._out("how")
-
-
-class OraclePerception:
-    """Ground truth in the networks' place, for upper bounds: labels from the scans' truth, the
-    part's true surface as its completion. Actions come from ``oracle_actions``."""
-
-    oracle = True
-
-    def __init__(self, truth: Truth):
-        self.truth = truth
-
-    def segment(self, start_n, start_normals, end_n, end_normals, motion, start_labels, end_labels):
-        return start_labels, end_labels
-
-    def complete(self, partial_n, motion, true_part: int, to_norm) -> tuple[np.ndarray, str]:
-        return to_norm(self.truth.surfaces[true_part]), "ORACLE: the part's true surface"
 
 
 def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = False, resume: bool = False,
@@ -206,7 +90,7 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
         (out / "c0").mkdir(exist_ok=True)
         c0.save(out / "c0")
         scan_picture(c0, out / "c0" / "scan.png", f"C0 of {source.describe()} (colour: true part, for the eye only)")
-        state = LoopState(static=_cloud_of(c0), exterior=_cloud_of(c0))
+        state = LoopState(static=cloud_of(c0), exterior=cloud_of(c0))
     else:
         c0 = Scan.load(out / "c0" / "scan.npz")
         world.set_joint_positions(exe.context, state.object_q)  # the simulated world as the killed run left it
@@ -222,7 +106,7 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
         T_a, why = networks.interaction.T_a
         loop = LoopConfig(selection=SelectionConfig(T_a=T_a))
         say(f"termination: Count(I > {T_a:.2f}) < {loop.selection.T_c}, T_a {why}")
-    job = _Loop(exe, world, gt, truth, perception, c0, T_NS, loop, config, rng, out, say, clock)
+    job = Loop(exe, world, gt, truth, perception, c0, T_NS, loop, config, rng, out, say, clock)
     stop = job.run(state)
 
     say("static body | completion (M = 0) and meshing")
@@ -286,209 +170,6 @@ def demo(out: Path) -> dict:
     return report
 
 
-class _Loop:
-    """The iterations of one run; holds the robot, the perception and the run's folders."""
-
-    def __init__(self, exe, world, gt, truth, perception, c0, T_NS, loop, config, rng, out, say, clock):
-        self.exe, self.world, self.gt, self.truth, self.perception = exe, world, gt, truth, perception
-        self.c0, self.T_NS, self.loop, self.config, self.rng, self.out, self.say, self.clock = \
-            c0, T_NS, loop, config, rng, out, say, clock
-        self.moving = {p.name: k for k, p in enumerate(gt.parts) if p.joint is not None}
-
-    def to_norm(self, p: np.ndarray) -> np.ndarray:
-        return np.asarray(p, float) @ self.T_NS[:3, :3].T + self.T_NS[:3, 3]
-
-    def to_world(self, p: np.ndarray) -> np.ndarray:
-        Ti = np.linalg.inv(self.T_NS)
-        return np.asarray(p, float) @ Ti[:3, :3].T + Ti[:3, 3]
-
-    def motion_n(self, fit: FittedMotion | None) -> np.ndarray:
-        if fit is None:
-            return np.zeros(7, np.float32)
-        d = self.T_NS[:3, :3] @ fit.direction
-        return motion_vector(fit.type, self.to_norm(fit.origin), d / np.linalg.norm(d))
-
-    # --- the loop ---------------------------------------------------------------------------
-    def run(self, state: LoopState) -> str:
-        while len(state.iterations) < self.loop.max_actions:
-            k = len(state.iterations)
-            t0 = time.perf_counter()
-            action, why = self.select(state, k)
-            self.clock("interaction", t0)
-            if action is None:
-                self.say(f"loop ended: {why}")
-                return why
-            record = self.iterate(state, action, k)
-            state.iterations.append(record)
-            state.object_q = self.world.joint_positions(self.exe.context)
-            self.save_iteration(state, record, k)
-        why = f"action limit ({self.loop.max_actions})"
-        self.say(f"loop ended: {why}")
-        return why
-
-    def select(self, state: LoopState, k: int) -> tuple[Action | None, str]:
-        if self.perception.oracle:
-            done = {p.true_part for p in state.parts}
-            for name, j in self.moving.items():
-                if j in done or self.gt.parts[j].behind:
-                    continue
-                tried = sum(1 for r in state.iterations if r.get("target") == name)
-                if tried >= 3:
-                    continue
-                candidates = oracle_actions(self.c0, self.gt, j, self.rng)
-                for p in state.failed:
-                    candidates = _drop_near(candidates, Action(np.asarray(p), np.zeros(3), 0.0))
-                if candidates:
-                    return candidates[0], name
-            return None, "ORACLE: every reachable part tried"
-        cloud = state.exterior
-        idx = farthest_point_indices(cloud.points, PAPER.n_points, self.rng)
-        pts, nrm = cloud.points[idx], cloud.normals[idx]
-        I, D = self.perception.interactability(self.to_norm(pts), nrm)
-        n_hot = int(np.count_nonzero(I > self.loop.selection.T_a))
-        if should_stop(I, self.loop.selection):
-            return None, f"terminated: Count(I > {self.loop.selection.T_a:.2f}) = {n_hot} < {self.loop.selection.T_c}"
-        i = best_candidate(pts, I, [np.asarray(p) for p in state.failed], self.loop.selection)
-        if i is None:
-            return None, "no candidate left"
-        action = Action(pts[i], D[i] / np.linalg.norm(D[i]), float(I[i]))
-        iter_dir = self.out / f"iter_{k}"
-        iter_dir.mkdir(exist_ok=True)
-        interactability_picture(self.to_norm(pts), I, self.to_norm(pts[i]), action.direction, self.to_norm(self.c0.camera_poses[0][:3, 3]),
-                                iter_dir / "interactability.png", f"I{k} ({n_hot} points above T_a)")
-        np.savez_compressed(iter_dir / "interactability.npz", points=pts, I=I, directions=D)
-        return action, f"I = {action.score:.2f}, {n_hot} hot points"
-
-    def iterate(self, state: LoopState, action: Action, k: int) -> dict:
-        """One action: pull, fit, scan the opened state, segment, reconstruct the part, restore, update."""
-        exe, world = self.exe, self.world
-        iter_dir = self.out / f"iter_{k}"
-        iter_dir.mkdir(exist_ok=True)
-        q_before = world.joint_positions(exe.context)
-        scans: list[Scan] = []
-
-        def scan_opened(o: Outcome) -> Scan:
-            self.say(f"iter {k} | scan | C1 of the opened state")
-            scans.append(exe.rescan_object(self.c0, lambda p: disturbed(o.fit, action.point, p)))
-            return scans[-1]
-
-        t0 = time.perf_counter()
-        self.say(f"iter {k} | manipulation | action at I = {action.score:.2f}")
-        o = execute(exe, world, action, self.c0, self.say, f"iter {k}", while_open=scan_opened)
-        self.clock("manipulation", t0)
-        record = {"iteration": k, "action": o.entry, "timing": o.timing}
-        # Evaluation only: which part the pull opened, from the simulator's joints.
-        q_open = o.q_open or q_before
-        share = {n: (q_open[n] - q_before[n]) / (self.gt.parts[j].joint.upper - self.gt.parts[j].joint.lower) for n, j in self.moving.items()}
-        opened = max(share, key=share.get) if share else None
-        record["opened_part"] = opened if opened and share[opened] >= MIN_OPENED else None
-        record["opened_fraction"] = share.get(opened, 0.0) if opened else 0.0
-        if self.perception.oracle:
-            record["target"] = action_target(self.gt, self.c0, action)
-        if o.fit is None or not scans:
-            state.failed.append(action.point.tolist())
-            record["result"] = "failed: " + o.entry["result"]
-            return record
-        c1 = scans[0]
-        self.truth.add_scan(c1)
-        c1.save(iter_dir)
-
-        # Segmentation (loop step 7) on the static cloud and C1, 4,096 points each, with M.
-        t0 = time.perf_counter()
-        self.say(f"iter {k} | segmentation")
-        M = self.motion_n(o.fit)
-        S = state.static
-        i0 = farthest_point_indices(S.points, PAPER.n_points, self.rng)
-        i1 = farthest_point_indices(c1.points, PAPER.n_points, self.rng)
-        ids0, int0 = self.truth.labels(S.points)
-        part = self.moving[opened] if record["opened_part"] else -1
-        t0_labels, t1_labels = pair_labels(S.points, ids0, int0, c1.points, c1.part_ids, c1.interior, part)
-        l0, l1 = self.perception.segment(self.to_norm(S.points[i0]), S.normals[i0], self.to_norm(c1.points[i1]), c1.normals[i1], M,
-                                         start_labels=t0_labels[i0], end_labels=t1_labels[i1])
-        record["segmentation"] = {"mIoU_start": mean_iou(l0, t0_labels[i0], len(START_CLASSES)),
-                                  "mIoU_end": mean_iou(l1, t1_labels[i1], len(END_CLASSES)),
-                                  "A_seg_start": segmentation_accuracy(l0, t0_labels[i0]),
-                                  "A_seg_end": segmentation_accuracy(l1, t1_labels[i1])}
-        segmentation_picture(self.to_norm(S.points[i0]), self.to_norm(c1.points[i1]), (l0, l1), (t0_labels[i0], t1_labels[i1]),
-                             self.to_norm(self.c0.camera_poses[0][:3, 3]), iter_dir / "segmentation.png", f"iteration {k}")
-        # Every point of both full clouds takes the label of its nearest labelled point.
-        L0 = l0[cKDTree(S.points[i0]).query(S.points)[1]]
-        L1 = l1[cKDTree(c1.points[i1]).query(c1.points)[1]]
-        self.clock("segmentation", t0)
-        n_moving = int(np.count_nonzero(l0 == MOVING))
-        if n_moving < MIN_MOVING_POINTS:
-            # The cup moved along a fitted path, yet C1 shows nothing moved: the part swung back when
-            # let go (a bottom-hinged door below its balance angle does). Pulling it again would end the
-            # same way, so the region it swept leaves the map's input, as a reconstructed part does.
-            state.failed.append(action.point.tolist())
-            state.exterior = state.exterior.subset(~disturbed(o.fit, action.point, state.exterior.points))
-            record["result"] = (f"no part: the segmentation found {n_moving} moving points in C0 (at least {MIN_MOVING_POINTS}); "
-                                "the part moved but did not stay open, and the region it swept is left out of the map")
-            self.say(f"iter {k} | {record['result']}")
-            return record
-
-        # The part (loop step 8): P0 plus P1 moved back, completed with M, meshed.
-        t0 = time.perf_counter()
-        name = f"part_{len(state.parts)}"
-        self.say(f"iter {k} | completion | {name} ({o.fit.type})")
-        fit = o.fit
-        merged = part_cloud(S, L0, _cloud_of(c1), L1, fit.type, fit.origin,
-                            fit.direction, fit.range)
-        completed_n, how = self.perception.complete(self.to_norm(merged.points), M, true_part=part, to_norm=self.to_norm)
-        completed = self.to_world(completed_n)
-        self.clock("completion", t0)
-        t0 = time.perf_counter()
-        self.say(f"iter {k} | meshing | {name} ({self.config.mesher})")
-        mesh = mesh_cloud(completed, self.config.mesher)
-        self.clock("meshing", t0)
-        model = PartModel(name, fit, merged, completed, how, mesh, part if part >= 0 else None)
-        model.save(iter_dir)
-        completion_picture(self.to_norm(merged.points), completed_n, self.to_norm(self.truth.surfaces[part]) if part >= 0 else completed_n,
-                           iter_dir / "completion.png", f"{name}: {how}")
-        state.parts.append(model)
-        # The update (loop step 9): the part leaves the static cloud, what its opening revealed joins it.
-        state.static = update_static(S, L0, _cloud_of(c1), L1)
-        state.exterior = state.exterior.subset(L0[cKDTree(S.points).query(state.exterior.points)[1]] != MOVING)
-        record |= {"result": "reconstructed", "part": name, "fitted": fit.to_dict(), "completion": how,
-                   "n_moving_start": n_moving, "static_points": len(state.static)}
-        self.say(f"iter {k} | {name} reconstructed; the static cloud now holds {len(state.static)} points")
-        return record
-
-    def static_body(self, state: LoopState) -> PartModel:
-        static = state.static
-        completed_n, how = self.perception.complete(self.to_norm(static.points), np.zeros(7, np.float32),
-                                                    true_part=next(i for i, p in enumerate(self.gt.parts) if p.joint is None),
-                                                    to_norm=self.to_norm)
-        completed = self.to_world(completed_n)
-        body = PartModel("body", None, static, completed, how, mesh_cloud(completed, self.config.mesher))
-        body.true_part = next(i for i, p in enumerate(self.gt.parts) if p.joint is None)
-        (self.out / "body").mkdir(exist_ok=True)
-        body.save(self.out / "body")
-        completion_picture(self.to_norm(static.points), completed_n, self.to_norm(self.truth.surfaces[body.true_part]),
-                           self.out / "body" / "completion.png", f"static body: {how}")
-        return body
-
-    def save_iteration(self, state: LoopState, record: dict, k: int) -> None:
-        iter_dir = self.out / f"iter_{k}"
-        np.savez_compressed(iter_dir / "state.npz", static_points=state.static.points, static_normals=state.static.normals,
-                            exterior_points=state.exterior.points, exterior_normals=state.exterior.normals,
-                            failed=np.asarray(state.failed, float).reshape(-1, 3))
-        record["object_q"] = state.object_q
-        # Written last: an iteration folder without it was cut off and is redone on resume.
-        (iter_dir / "iteration.json").write_text(json.dumps(record, indent=1, default=_jsonable) + "\n")
-
-
-def action_target(gt, c0: Scan, action: Action) -> str | None:
-    """ORACLE: the part whose scan points hold the oracle's action point."""
-    i = int(np.argmin(np.linalg.norm(c0.points - action.point, axis=1)))
-    k = int(c0.part_ids[i])
-    return gt.parts[k].name if 0 <= k < len(gt.parts) else None
-
-
-def _cloud_of(scan: Scan) -> Cloud:
-    return Cloud(scan.points.astype(float), scan.normals.astype(float))
-
-
 def _resume(out: Path, truth: Truth, say) -> LoopState | None:
     """The loop state after the last complete iteration, or None when the run has no C0 yet."""
     if not (out / "c0" / "scan.npz").is_file():
@@ -503,7 +184,7 @@ def _resume(out: Path, truth: Truth, say) -> LoopState | None:
             shutil.rmtree(stale)  # cut off mid-iteration: redone
     if not records:
         c0 = Scan.load(out / "c0" / "scan.npz")
-        return LoopState(static=_cloud_of(c0), exterior=_cloud_of(c0))
+        return LoopState(static=cloud_of(c0), exterior=cloud_of(c0))
     last = np.load(out / f"iter_{k - 1}" / "state.npz")
     state = LoopState(static=Cloud(last["static_points"], last["static_normals"]),
                       exterior=Cloud(last["exterior_points"], last["exterior_normals"]), failed=last["failed"].tolist(),

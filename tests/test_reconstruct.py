@@ -12,7 +12,8 @@ from drake_recon.evaluation import Truth
 from drake_recon.interact_job import LoopConfig
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.objects.source import ObjectSource
-from drake_recon.reconstruct_job import ModelFiles, PartModel, ReconstructConfig, reconstruct
+from drake_recon.reconstruct_job import reconstruct
+from drake_recon.reconstruction import ModelFiles, PartModel, ReconstructConfig
 from drake_recon.twin import check_twin, write_twin
 from perception.action_selection import SelectionConfig
 from perception.cloud_update import Cloud
