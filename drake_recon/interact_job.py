@@ -182,12 +182,12 @@ class Outcome:
 
 
 def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: str,
-            while_open: Callable[[Outcome], Scan] | None = None) -> Outcome:
+            while_open: Callable[[Outcome], Scan | None] | None = None) -> Outcome:
     """Reach, seal, pull, and, when the cup travelled, fit the motion and push the part back.
 
     ``while_open`` runs with the part left open and the cup let go (the reconstruction scans the
-    opened state there) and returns the scan it took; the robot then comes back to where it let
-    go, localises against that scan, seals again and pushes the part back."""
+    opened state there) and returns the scan it took, or None; the robot then comes back to where
+    it let go, localises against that scan (if any), seals again and pushes the part back."""
     entry = {"point": action.point.tolist(), "direction": action.direction.tolist(), "score": action.score}
     o = Outcome(entry)
     ta = time.perf_counter()

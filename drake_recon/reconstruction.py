@@ -15,6 +15,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from drake_recon.config import MODELS_DIR, PAPER
+from drake_recon.errors import InputError
 from drake_recon.evaluation import Truth
 from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _drop_near, _jsonable, execute, oracle_actions
 from drake_recon.metrics import mean_iou, segmentation_accuracy
@@ -220,9 +221,14 @@ class Loop:
         q_before = world.joint_positions(exe.context)
         scans: list[Scan] = []
 
-        def scan_opened(o: Outcome) -> Scan:
+        def scan_opened(o: Outcome) -> Scan | None:
             self.say(f"iter {k} | scan | C1 of the opened state")
-            scans.append(exe.rescan_object(self.c0, lambda p: disturbed(o.fit, action.point, p)))
+            try:
+                scans.append(exe.rescan_object(self.c0, lambda p: disturbed(o.fit, action.point, p)))
+            except InputError as e:  # no way to a viewpoint: this action gives no part, the run goes on
+                o.entry["scan"] = f"no scan of the opened state: {e}"
+                self.say(f"iter {k} | {o.entry['scan']}")
+                return None
             return scans[-1]
 
         t0 = time.perf_counter()
@@ -240,7 +246,7 @@ class Loop:
             record["target"] = action_target(self.gt, self.c0, action)
         if o.fit is None or not scans:
             state.failed.append(action.point.tolist())
-            record["result"] = "failed: " + o.entry["result"]
+            record["result"] = "failed: " + o.entry.get("scan", o.entry["result"])
             return record
         c1 = scans[0]
         self.truth.add_scan(c1)

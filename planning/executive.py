@@ -357,7 +357,7 @@ class Executive:
             q[[self.scene.idx[j] for j in ARM_JOINTS]] = TUCKED_ARM
         return q
 
-    def return_to(self, q_back: np.ndarray, point: np.ndarray, pull_dir: np.ndarray, c_ref: Scan) -> str | None:
+    def return_to(self, q_back: np.ndarray, point: np.ndarray, pull_dir: np.ndarray, c_ref: Scan | None) -> str | None:
         """Come back to ``q_back`` (where the cup let go of an opened part) the way ``rescan_object``
         left: to BACK_OFF behind it with the arm folded, unfold there, and drive straight in with the
         arm as it was, so that the arm never sweeps through the open part the planner does not know of."""
