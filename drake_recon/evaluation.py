@@ -44,8 +44,8 @@ class Truth:
             self.surfaces.append(np.asarray(points))
             interior.append(scanner.interior_flags(context, points, np.full(len(points), k), mesh.face_normals[faces]))
         self.interior = interior  # per part: which surface samples no camera sees at rest
-        self._labelled: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-        self._tree = None
+        self._labelled: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # points, part ids, interior flags per scan
+        self._tree = self._all = None  # built on the first lookup after a scan is added
 
     # --- labels of the loop's clouds ----------------------------------------------------------
     def add_scan(self, scan: Scan) -> None:

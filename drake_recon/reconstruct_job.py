@@ -204,8 +204,7 @@ def _resume(out: Path, truth: Truth, say) -> LoopState | None:
 
 def _pictures(out: Path, truth: Truth, state: LoopState, body: PartModel) -> None:
     """Error maps of every mesh against its true part (evaluation), and the final model with its axes."""
-    folders = {p.name: out / f"iter_{r['iteration']}" for r in state.iterations if r.get("result") == "reconstructed"
-               for p in state.parts if p.name == r["part"]}
+    folders = {r["part"]: out / f"iter_{r['iteration']}" for r in state.iterations if r.get("result") == "reconstructed"}
     for p in state.parts + [body]:
         if p.true_part is None:
             continue

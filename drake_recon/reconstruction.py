@@ -173,6 +173,8 @@ class Loop:
                 self.say(f"loop ended: {why}")
                 return why
             record = self.iterate(state, action, k)
+            if self.perception.oracle:
+                record["target"] = why  # the part the oracle chose, counted against its tries
             state.iterations.append(record)
             state.object_q = self.world.joint_positions(self.exe.context)
             self.save_iteration(state, record, k)
@@ -242,13 +244,12 @@ class Loop:
         opened = max(share, key=share.get) if share else None
         record["opened_part"] = opened if opened and share[opened] >= MIN_OPENED else None
         record["opened_fraction"] = share.get(opened, 0.0) if opened else 0.0
-        if self.perception.oracle:
-            record["target"] = action_target(self.gt, self.c0, action)
         if o.fit is None or not scans:
             state.failed.append(action.point.tolist())
             record["result"] = "failed: " + o.entry.get("scan", o.entry["result"])
             return record
         c1 = scans[0]
+        C1 = cloud_of(c1)
         self.truth.add_scan(c1)
         c1.save(iter_dir)
 
@@ -291,8 +292,7 @@ class Loop:
         name = f"part_{len(state.parts)}"
         self.say(f"iter {k} | completion | {name} ({o.fit.type})")
         fit = o.fit
-        merged = part_cloud(S, L0, cloud_of(c1), L1, fit.type, fit.origin,
-                            fit.direction, fit.range)
+        merged = part_cloud(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
         completed_n, how = self.perception.complete(self.to_norm(merged.points), M, true_part=part, to_norm=self.to_norm)
         completed = self.to_world(completed_n)
         self.clock("completion", t0)
@@ -306,7 +306,7 @@ class Loop:
                            iter_dir / "completion.png", f"{name}: {how}")
         state.parts.append(model)
         # The update (loop step 9): the part leaves the static cloud, what its opening revealed joins it.
-        state.static = update_static(S, L0, cloud_of(c1), L1)
+        state.static = update_static(S, L0, C1, L1)
         state.exterior = state.exterior.subset(L0[cKDTree(S.points).query(state.exterior.points)[1]] != MOVING)
         record |= {"result": "reconstructed", "part": name, "fitted": fit.to_dict(), "completion": how,
                    "n_moving_start": n_moving, "static_points": len(state.static)}
@@ -315,12 +315,11 @@ class Loop:
 
     def static_body(self, state: LoopState) -> PartModel:
         static = state.static
-        completed_n, how = self.perception.complete(self.to_norm(static.points), np.zeros(7, np.float32),
-                                                    true_part=next(i for i, p in enumerate(self.gt.parts) if p.joint is None),
+        true_body = next(i for i, p in enumerate(self.gt.parts) if p.joint is None)  # evaluation (and the oracle)
+        completed_n, how = self.perception.complete(self.to_norm(static.points), np.zeros(7, np.float32), true_part=true_body,
                                                     to_norm=self.to_norm)
         completed = self.to_world(completed_n)
-        body = PartModel("body", None, static, completed, how, mesh_cloud(completed, self.config.mesher))
-        body.true_part = next(i for i, p in enumerate(self.gt.parts) if p.joint is None)
+        body = PartModel("body", None, static, completed, how, mesh_cloud(completed, self.config.mesher), true_body)
         (self.out / "body").mkdir(exist_ok=True)
         body.save(self.out / "body")
         completion_picture(self.to_norm(static.points), completed_n, self.to_norm(self.truth.surfaces[body.true_part]),
@@ -335,13 +334,6 @@ class Loop:
         record["object_q"] = state.object_q
         # Written last: an iteration folder without it was cut off and is redone on resume.
         (iter_dir / "iteration.json").write_text(json.dumps(record, indent=1, default=_jsonable) + "\n")
-
-
-def action_target(gt, c0: Scan, action: Action) -> str | None:
-    """ORACLE: the part whose scan points hold the oracle's action point."""
-    i = int(np.argmin(np.linalg.norm(c0.points - action.point, axis=1)))
-    k = int(c0.part_ids[i])
-    return gt.parts[k].name if 0 <= k < len(gt.parts) else None
 
 
 def cloud_of(scan: Scan) -> Cloud:

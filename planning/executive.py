@@ -338,7 +338,7 @@ class Executive:
             raise InputError("no collision-free way back to the first viewpoint for the scan of the opened state")
         self.localise(c0, moved)
         scan = self.scan_object(n_points, look=False)
-        source, target = (p[~moved(p)] if moved else p for p in (scan.points, c0.points))
+        source, target = _unmoved(scan.points, moved), _unmoved(c0.points, moved)
         T = np.eye(4)
         for _ in range(REGISTER_ROUNDS):  # ICP from a start several cm off stops short; restarting from its result goes on
             step = register(source @ T[:3, :3].T + T[:3, 3], target)
@@ -388,7 +388,7 @@ class Executive:
         """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief;
         returns the correction (dx, dy, dyaw)."""
         view = self.capture()
-        T = register(*(p[~moved(p)] if moved else p for p in (view.points, c0.points)))  # believed frame -> C0's frame
+        T = register(_unmoved(view.points, moved), _unmoved(c0.points, moved))  # believed frame -> C0's frame
         q_b = self.q()[self.base]
         p = T[:3, :3] @ np.array([q_b[0], q_b[1], 0.0]) + T[:3, 3]
         correction = np.array([p[0] - q_b[0], p[1] - q_b[1], np.arctan2(T[1, 0], T[0, 0])])
@@ -500,6 +500,10 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06)
     if np.linalg.norm(T[:2, 3]) > MAX_SHIFT or abs(np.degrees(yaw)) > MAX_YAW_DEG:
         return np.eye(4)
     return T
+
+
+def _unmoved(points: np.ndarray, moved: Callable[[np.ndarray], np.ndarray] | None) -> np.ndarray:
+    return points if moved is None else points[~moved(points)]
 
 
 def _planar(xy_yaw: np.ndarray) -> np.ndarray:
