@@ -28,6 +28,7 @@ from drake_recon.objects.categories import CATEGORIES, generate, seeds_of, split
 from drake_recon.objects.export import write_object
 from drake_recon.world import Scenario, build_world
 from perception.scanning import Scanner
+from planning.opening import OPENINGS, OpeningConfig
 
 SCAN_TARGET_S = 1.0
 WORKERS = 2  # the machine's cores
@@ -91,10 +92,11 @@ class InteractJob:
     work: str
     cup: str = "force"
     model: str | None = None
+    opening: str = "informed"
 
     @property
     def name(self) -> str:
-        return f"{self.category}_{self.seed}_{self.cup}_{Path(self.model).stem if self.model else 'oracle'}"
+        return f"{self.category}_{self.seed}_{self.cup}_{Path(self.model).stem if self.model else 'oracle'}_{self.opening}"
 
 
 def interact_one(job: InteractJob) -> tuple[InteractJob, dict]:
@@ -102,20 +104,23 @@ def interact_one(job: InteractJob) -> tuple[InteractJob, dict]:
     from drake_recon.objects.source import ObjectSource
 
     report = interact(ObjectSource(category=job.category, seed=job.seed), Path(job.work) / job.name, seed=job.seed, replay=False,
-                      quiet=True, cup=job.cup, oracle=job.model is None, **({"model": Path(job.model)} if job.model else {}))
+                      quiet=True, cup=job.cup, oracle=job.model is None, opening=OpeningConfig(mode=job.opening),
+                      **({"model": Path(job.model)} if job.model else {}))
     return job, report
 
 
 def bench_robot(split: str, per_category: int, work: Path, out: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
-    """The oracle interaction loop over held-out objects, two worker processes."""
-    jobs = [InteractJob(c, s, str(work)) for c in CATEGORIES for s in seeds_of(split, per_category)]
-    parts = {c: [] for c in CATEGORIES}
+    """The oracle interaction loop over held-out objects, two worker processes; each object twice, with
+    the informed opening (the figures) and with the paper's single pull (its opened fraction beside)."""
+    jobs = [InteractJob(c, s, str(work), opening=o) for c in CATEGORIES for s in seeds_of(split, per_category) for o in OPENINGS]
+    parts = {o: {c: [] for c in CATEGORIES} for o in OPENINGS}
     listing = []
     for job, report in run_jobs(jobs, "bench robot"):
         category, seed = job.category, job.seed
-        parts[category] += [p for p in report["parts"] if not p.get("skipped")]
-        listing += [{"category": category, "seed": seed, "part": p["part"], "success": p["success"],
+        parts[job.opening][category] += [p for p in report["parts"] if not p.get("skipped")]
+        listing += [{"category": category, "seed": seed, "opening": job.opening, "part": p["part"], "success": p["success"],
                      "result": p.get("reason") or (p["actions"][-1]["result"] if p.get("actions") else ""),
+                     "informed": p["actions"][-1].get("informed") if p.get("actions") else None,
                      "opened_fraction": p.get("opened_fraction"), "errors": p.get("errors")} for p in report["parts"]]
 
     def summary(ps):
@@ -127,21 +132,31 @@ def bench_robot(split: str, per_category: int, work: Path, out: Path) -> tuple[d
                 "E_mo_dir_median": _median([p["errors"]["E_mo_dir"] for p in ok]),
                 "E_mo_pos_median": _median([p["errors"]["E_mo_pos"] for p in ok if "E_mo_pos" in p["errors"]]),
                 "opened_fraction": _mean([p["opened_fraction"] for p in ps]),
+                "opened_above_0.8": _mean([float(p["opened_fraction"] > 0.8) for p in ps]),
                 "type_correct": _mean([float(p["type_correct"]) for p in ok]),
                 "restored": _mean([float(p["restored"]) for p in ok]),
                 "wall_s_per_part": _mean([p["timing"]["total_s"] for p in ps])}
 
-    figures = summary([p for ps in parts.values() for p in ps])
+    informed, single = ([p for ps in parts[o].values() for p in ps] for o in OPENINGS)
+    figures = summary(informed)
     figures["oracle"] = True
-    figures["per_category"] = {c: summary(ps) for c, ps in parts.items() if ps}
+    figures["opened_fraction_informed"], figures["opened_fraction_single"] = figures["opened_fraction"], summary(single)["opened_fraction"]
+    figures["opened_above_0.8_single"] = summary(single)["opened_above_0.8"]
+    figures["single"] = summary(single) | {"per_category": {c: summary(ps) for c, ps in parts["single"].items() if ps}}
+    figures["per_category"] = {c: summary(ps) for c, ps in parts["informed"].items() if ps}
     figures["parts"] = listing
     paper = {"E_mo_dir": "2.00 (Ditto 9.68)", "E_mo_pos": "1.13 (Ditto 5.21)"}
-    target = {"success_rate": ">= 0.95", "E_mo_dir": "<= 0.05", "E_mo_pos": "<= 0.5", "wall_s_per_part": "< 20"}
+    target = {"success_rate": ">= 0.95", "E_mo_dir": "<= 0.05", "E_mo_pos": "<= 0.5", "wall_s_per_part": "< 20",
+              "opened_fraction_informed": ">= 0.9", "opened_above_0.8": ">= 0.9"}
     rows = [(k, f"{figures[k]:.4f}", paper.get(k, "-"), target.get(k, "")) for k in
-            ("success_rate", "E_mo_dir", "E_mo_pos", "E_mo_dir_median", "E_mo_pos_median", "angle_deg", "opened_fraction",
-             "type_correct", "restored", "wall_s_per_part")]
-    rows += [(f"{c}: success / E_mo_dir / E_mo_pos / opened", f"{v['success_rate']:.2f} / {v['E_mo_dir']:.4f} / {v['E_mo_pos']:.4f} / "
-              f"{v['opened_fraction']:.2f}", "-", "") for c, v in figures["per_category"].items()]
+            ("success_rate", "E_mo_dir", "E_mo_pos", "E_mo_dir_median", "E_mo_pos_median", "angle_deg", "opened_fraction_informed",
+             "opened_above_0.8", "opened_fraction_single", "opened_above_0.8_single", "type_correct", "restored", "wall_s_per_part")]
+    rows.append(("single pull: success / E_mo_dir / E_mo_pos / restored / s per part",
+                 " / ".join(f"{figures['single'][k]:.4f}" for k in ("success_rate", "E_mo_dir", "E_mo_pos", "restored", "wall_s_per_part")),
+                 "-", "the paper's pull"))
+    rows += [(f"{c}: success / E_mo_dir / E_mo_pos / opened (single)", f"{v['success_rate']:.2f} / {v['E_mo_dir']:.4f} / "
+              f"{v['E_mo_pos']:.4f} / {v['opened_fraction']:.2f} ({figures['single']['per_category'][c]['opened_fraction']:.2f})", "-", "")
+             for c, v in figures["per_category"].items()]
     rows.append(("actions", "ORACLE: chosen from ground truth", "", ""))
     return figures, rows
 

@@ -26,6 +26,13 @@ def _object_args(p: argparse.ArgumentParser, variant: bool = True) -> None:
     g.add_argument("--front", choices=tuple(FRONTS), help="imported objects: the file's front axis (default -x for mobility.urdf, else +x)")
 
 
+def _opening_arg(p: argparse.ArgumentParser) -> None:
+    from planning.opening import OPENINGS
+
+    p.add_argument("--opening", choices=OPENINGS, default=OPENINGS[0],
+                   help="after the first pull: follow the fitted motion to the full opening (informed), or stop (the paper's single pull)")
+
+
 def _source(args):
     from drake_recon.objects.source import ObjectSource
 
@@ -68,17 +75,19 @@ def cmd_scan(args) -> None:
 
 def cmd_interact(args) -> None:
     from drake_recon.interact_job import interact
+    from planning.opening import OpeningConfig
 
     interact(_source(args), Path(args.out), seed=args.noise_seed, replay=not args.no_replay, quiet=args.quiet, cup=args.cup,
-             oracle=args.oracle, model=Path(args.model))
+             oracle=args.oracle, model=Path(args.model), opening=OpeningConfig(mode=args.opening))
 
 
 def cmd_reconstruct(args) -> None:
     from drake_recon.reconstruct_job import reconstruct
     from drake_recon.reconstruction import ReconstructConfig
+    from planning.opening import OpeningConfig
 
     reconstruct(_source(args), Path(args.out), seed=args.noise_seed, oracle=args.oracle, resume=args.resume, quiet=args.quiet,
-                config=ReconstructConfig(mesher=args.mesher, replay=not args.no_replay))
+                config=ReconstructConfig(mesher=args.mesher, replay=not args.no_replay, opening=OpeningConfig(mode=args.opening)))
 
 
 def cmd_bench(args) -> None:
@@ -165,6 +174,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay (replay.html)")
     p.add_argument("--cup", choices=("force", "constraint"), default="force",
                    help="suction model: SAP distance constraint or a spring LeafSystem (benchmarks/bench_cup_models.py)")
+    _opening_arg(p)
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_interact)
@@ -174,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--oracle", action="store_true", help="ground truth in the networks' place (upper bounds; said in the output)")
     p.add_argument("--resume", action="store_true", help="continue a run in --out that was stopped")
     p.add_argument("--mesher", choices=MESHERS, default=DEFAULT_MESHER)
+    _opening_arg(p)
     p.add_argument("--noise-seed", type=int, default=0, help="seed of the depth noise and the localisation error")
     p.add_argument("--no-replay", action="store_true", help="skip the Meshcat replay (replay.html)")
     p.add_argument("--quiet", action="store_true")

@@ -30,6 +30,7 @@ class PaperConstants:
 
 
 PAPER = PaperConstants()
+DOOR_CAP_DEG = 120.0  # a door counts as fully open at this angle (issue 8's opened fraction), and is opened no further
 
 
 @dc.dataclass

@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 from scipy.spatial import cKDTree
 
-from drake_recon.config import MODELS_DIR, PAPER
+from drake_recon.config import DOOR_CAP_DEG, MODELS_DIR, PAPER
 from drake_recon.pictures import interactability_picture
 from drake_recon.objects.ground_truth import GroundTruth, PartTruth
 from drake_recon.objects.source import ObjectSource
@@ -37,6 +37,7 @@ from perception.systems import InteractionSystem, point_cloud
 from planning.executive import Executive, PullConfig
 from drake_recon.metrics import axis_errors
 from planning.motion_fit import FittedMotion, fit_motion
+from planning.opening import OpeningConfig, opening_path
 from planning.scene import PlanningScene
 
 MAX_ATTEMPTS = 3  # oracle: actions per part before it is reported as failed
@@ -88,7 +89,7 @@ def _drop_near(actions: list[Action], failed: Action) -> list[Action]:
 
 def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | None = None, replay: bool = True,
              quiet: bool = False, cup: str = "force", oracle: bool = False, model: Path = DEFAULT_MODEL,
-             loop: LoopConfig | None = None) -> dict:
+             loop: LoopConfig | None = None, opening: OpeningConfig | None = None) -> dict:
     say = (lambda *_: None) if quiet else (lambda m: print(f"[interact] {m}", file=sys.stderr, flush=True))
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -115,7 +116,7 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
         meshcat = Meshcat()
     world = build_world(scenario, meshcat=meshcat)
     scene = PlanningScene(world)
-    exe = Executive(world, scene, Scanner(world, dome=dome), rng, pull)
+    exe = Executive(world, scene, Scanner(world, dome=dome), rng, pull, opening=opening)
     visualizer = world.visualizer
     if visualizer is not None:
         visualizer.StartRecording(False)
@@ -176,7 +177,8 @@ class Outcome:
 
     entry: dict
     fit: FittedMotion | None = None
-    q_open: dict | None = None  # joint positions at the end of the pull (evaluation only)
+    q_open: dict | None = None  # joint positions at the end of the opening (evaluation only)
+    q_single: dict | None = None  # ... at the end of the first pull, before the informed opening
     q_after: dict | None = None  # ... after the restore (evaluation only)
     timing: dict = dc.field(default_factory=dict)
 
@@ -206,7 +208,8 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
         return o
     entry["attached_to"] = body
     tp = time.perf_counter()
-    rec = exe.pull(action.direction)
+    informed = exe.opening.mode == "informed"
+    rec = exe.pull(action.direction, exe.opening.first_pull_m if informed else np.inf)
     o.timing["pull_s"] = time.perf_counter() - tp
     o.q_open = world.joint_positions(exe.context)
     # The robot judges the pull by its own cup path, never by the simulator's joint.
@@ -218,9 +221,15 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
         if world.suction.is_attached(exe.context):
             exe.release_and_retreat()
         return o
-    # The first ticks carry the seal's settling, the last ones a torn-off cup: fit what is between.
-    path = np.asarray(rec.cup_path)[TRIM_START:len(rec.cup_path) - (TRIM_END if "lost" in rec.reason else 0)]
-    o.fit = fit_motion(path, exe.scale_norm)
+    if "lost" in rec.reason:  # the last ticks carry a torn-off cup flying free
+        del rec.cup_path[-TRIM_END:], rec.body_path[-TRIM_END:]
+    o.fit = fit_motion(np.asarray(rec.cup_path[TRIM_START:]), exe.scale_norm)  # the first ticks carry the seal's settling
+    if informed:
+        o.q_single = o.q_open
+        entry["informed"] = _open_further(exe, world, o.fit, rec)
+        o.q_open = world.joint_positions(exe.context)
+        o.fit = fit_motion(np.asarray(rec.cup_path[TRIM_START:]), exe.scale_norm)  # the longer path fits better
+        say(f"  {label}: informed opening: {entry['informed']}")
     end, (_, axis) = np.asarray(rec.cup_path[-1]), exe.cup()
     if while_open is not None:
         if world.suction.is_attached(exe.context):
@@ -239,7 +248,7 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
             exe.approach_and_seal(end + 0.005 * axis, -axis)
         # Pushing a part shut needs no seal: the cup presses on the face it pulled.
         sealed = world.suction.is_attached(exe.context)
-        exe.push_back(np.asarray(rec.cup_path))
+        exe.push_back(rec)
         entry["restore"] = "pushed back along the recorded path" + ("" if sealed else " by contact (the cup did not seal)")
     exe.release_and_retreat()
     o.timing["restore_s"] = time.perf_counter() - tr
@@ -247,16 +256,47 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     return o
 
 
+def _open_further(exe: Executive, world: World, fit: FittedMotion, rec) -> str:
+    """The informed opening after the first pull: seal again where the cup was torn off, then follow
+    the fitted motion; why it ended."""
+    end = np.asarray(rec.cup_path[-1])
+    if not world.suction.is_attached(exe.context):
+        exe.approach_and_seal(end + 0.005 * exe.cup()[1], -exe.cup()[1])
+        if not world.suction.is_attached(exe.context):
+            return "the cup did not seal again where it was torn off"
+        exe.record(rec)
+    while True:  # chunk by chunk, each planned on the fit of the whole path so far
+        points, tangents, last = opening_path(fit, exe.cup()[0], exe.opening)
+        if not len(points):
+            return "opened fully"
+        why = exe.open_along(points, tangents, rec)
+        if "lost" in why:
+            del rec.cup_path[-TRIM_END:], rec.body_path[-TRIM_END:]
+        if why:
+            return why
+        if last:
+            return "opened fully"
+        fit = fit_motion(np.asarray(rec.cup_path[TRIM_START:]), exe.scale_norm)
+
+
+def opened_share(part: PartTruth, q: dict) -> float:
+    """How far a part stands open: its joint over its range, a door's range capped at DOOR_CAP_DEG."""
+    j = part.joint
+    full = min(j.upper - j.lower, np.deg2rad(DOOR_CAP_DEG)) if j.type == "revolute" else j.upper - j.lower
+    return float((q[part.name] - j.lower) / full)
+
+
 def _fitted_part(gt: GroundTruth, part: PartTruth, actions: list[dict], o: Outcome, t0: float) -> dict:
     """A part the robot moved and fitted, with its figures against ground truth."""
     j = part.joint
     joint_range = j.upper - j.lower
-    opened = (o.q_open[part.name] - j.lower) / joint_range
+    opened = opened_share(part, o.q_open)
     errors = axis_errors(o.fit.origin, o.fit.direction, j.origin_world, j.direction_world, j.type == "revolute", gt.scale_norm)
     return {"part": part.name, "kind": part.kind, "success": bool(opened >= MIN_OPENED), "actions": actions,
             "fitted": o.fit.to_dict(), "type_correct": o.fit.type == j.type,
             "ground_truth": {"type": j.type, "origin": j.origin_world, "direction": j.direction_world, "range": joint_range},
             "errors": errors, "opened": o.q_open[part.name] - j.lower, "opened_fraction": opened,
+            "opened_fraction_single": opened_share(part, o.q_single or o.q_open),
             "range_error": abs(o.fit.range - (o.q_open[part.name] - j.lower)),  # rad or m, as the joint
             "restored": bool(abs(o.q_after[part.name] - j.lower) < 0.03 * joint_range + 1e-3), "closed_at": o.q_after[part.name],
             "timing": {**o.timing, "total_s": time.perf_counter() - t0}}
@@ -287,9 +327,9 @@ def _oracle_parts(exe: Executive, world: World, gt: GroundTruth, c0: Scan, rng, 
                 break
             candidates = _drop_near(candidates, candidates[0])
         if result is None:
-            j = part.joint
+            opened = opened_share(part, world.joint_positions(exe.context))
             result = {"part": part.name, "kind": part.kind, "success": False, "actions": attempts,
-                      "opened_fraction": (world.joint_positions(exe.context)[part.name] - j.lower) / (j.upper - j.lower),
+                      "opened_fraction": opened, "opened_fraction_single": opened,
                       "reason": attempts[-1]["result"] if attempts else "no candidate action",
                       "timing": {"total_s": time.perf_counter() - t0}}
         results.append(result)

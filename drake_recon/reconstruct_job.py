@@ -78,7 +78,7 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
         meshcat = Meshcat()
     world = build_world(scenario, meshcat=meshcat)
     rng = np.random.default_rng(seed)
-    exe = Executive(world, PlanningScene(world), Scanner(world, dome=free.prepare_ground_truth()), rng)
+    exe = Executive(world, PlanningScene(world), Scanner(world, dome=free.prepare_ground_truth()), rng, opening=config.opening)
     if world.visualizer is not None:
         world.visualizer.StartRecording(False)
 

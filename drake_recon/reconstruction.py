@@ -21,7 +21,7 @@ from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _d
 from drake_recon.metrics import mean_iou, segmentation_accuracy
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
 from perception.action_selection import best_candidate, should_stop
-from perception.cloud_update import Cloud, part_cloud, update_static
+from perception.cloud_update import Cloud, opened_amount, part_cloud, update_static
 from perception.completion_net import CompletionNet
 from perception.interaction_net import InteractionNet
 from perception.meshing import DEFAULT_MESHER, mesh_cloud
@@ -31,6 +31,7 @@ from perception.segmentation_data import END_CLASSES, MOVING, START_CLASSES, mot
 from perception.segmentation_net import SegmentationNet
 from perception.systems import perception_diagram, point_cloud
 from planning.motion_fit import FittedMotion, disturbed
+from planning.opening import OpeningConfig
 
 MIN_MOVING_POINTS = 30  # the segmentation must find at least this many moving points in C0 to call it a part
 
@@ -48,6 +49,7 @@ class ReconstructConfig:
     loop: LoopConfig | None = None  # None: T_a calibrated in the interaction model's card
     mesher: str = DEFAULT_MESHER
     cup: str = "force"
+    opening: OpeningConfig = dc.field(default_factory=OpeningConfig)
     replay: bool = True
 
 
@@ -291,7 +293,8 @@ class Loop:
         t0 = time.perf_counter()
         name = f"part_{len(state.parts)}"
         self.say(f"iter {k} | completion | {name} ({o.fit.type})")
-        fit = o.fit
+        fit = dc.replace(o.fit, range=opened_amount(S, L0, C1, L1, o.fit.type, o.fit.origin, o.fit.direction, o.fit.range))
+        record["range_fitted"], record["range_from_scans"] = o.fit.range, fit.range
         merged = part_cloud(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
         completed_n, how = self.perception.complete(self.to_norm(merged.points), M, true_part=part, to_norm=self.to_norm)
         completed = self.to_world(completed_n)

@@ -13,6 +13,7 @@ import dataclasses as dc
 
 import numpy as np
 import open3d as o3d
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from perception.segmentation_data import MOVING, REVEALED
@@ -60,6 +61,30 @@ def undo_motion(cloud: Cloud, joint_type: str, origin: np.ndarray, direction: np
     R = Rotation.from_rotvec(-amount * d).as_matrix()
     o = np.asarray(origin, float)
     return Cloud((cloud.points - o) @ R.T + o, cloud.normals @ R.T)
+
+
+def opened_amount(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str, origin: np.ndarray,
+                  direction: np.ndarray, amount: float, tolerance: float = 0.01) -> float:
+    """How far the part stood open in C1, from the scans: the amount near the fitted one (the cup's
+    path) that brings most of P1 back within ``tolerance`` of P0. The part can go on moving after
+    the cup lets go (a door swung on by 6 degrees, and P1 moved back by the cup's range missed P0
+    by centimetres, one flung to its limit stood 45 degrees past the cup's last sample); the fitted
+    amount stands unless another one is clearly better."""
+    p0, p1 = c0.points[labels0 == MOVING], c1.subset(labels1 == MOVING)
+    if len(p0) < 30 or len(p1) < 30:
+        return amount
+    tree = cKDTree(p0)
+    p1 = p1.subset(np.linspace(0, len(p1) - 1, min(len(p1), 1000)).astype(int))  # a thousand points tell the angle
+    # Short of the cup's figure by a little (a part that swung back), beyond it by much (one that swung on).
+    back, on, step = (np.deg2rad(25.0), np.deg2rad(90.0), np.deg2rad(0.5)) if joint_type == "revolute" else (0.08, 0.3, 0.002)
+    amounts = amount + np.arange(-back, on + step / 2, step)
+
+    def share(a: float) -> float:
+        return float(np.mean(tree.query(undo_motion(p1, joint_type, origin, direction, a).points)[0] < tolerance))
+
+    shares = np.array([share(a) for a in amounts])
+    best = int(np.argmax(shares))
+    return float(amounts[best]) if shares[best] > share(amount) + 0.1 else amount
 
 
 def without_outliers(cloud: Cloud) -> Cloud:

@@ -24,6 +24,7 @@ from drake_recon.world import World
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan, Scanner, View
 from planning.control import RobotCommand
+from planning.opening import OpeningConfig
 from planning.scene import JointPath, PlanningScene
 
 TICK = 0.02  # s, the executive's rate (the controller runs at the plant's step)
@@ -62,15 +63,17 @@ class PullRecord:
     reason: str = ""
     cup_path: list = dc.field(default_factory=list)  # the cup tip in the world, from the robot's own kinematics
     max_force: float = 0.0
+    body_path: list = dc.field(default_factory=list)  # the base and torso (believed) at each cup_path sample
     n_rescans: int = 0
     sim_s: float = 0.0
 
 
 class Executive:
     def __init__(self, world: World, scene: PlanningScene, scanner: Scanner, rng: np.random.Generator,
-                 config: PullConfig | None = None, scale_norm: float = 1.0):
+                 config: PullConfig | None = None, scale_norm: float = 1.0, opening: OpeningConfig | None = None):
         self.world, self.scene, self.scanner, self.rng = world, scene, scanner, rng
         self.config = config or PullConfig()
+        self.opening = opening or OpeningConfig()
         self.scale_norm = scale_norm  # metres -> normalised units, from the robot's own scan C0
         self.context = world.new_context()
         self.simulator = Simulator(world.diagram, self.context)
@@ -78,6 +81,7 @@ class Executive:
         self.command_port = world.diagram.GetInputPort("robot_command")
         self.n = scene.n
         self.base = [scene.idx[j] for j in BASE_JOINTS]
+        self.body = self.base + [scene.idx[TORSO_JOINT]]  # what drives under the arm in a whole-body opening
         # Odometry error: true base joints minus what the robot believes. The simulation of the
         # physics uses it; the robot's reasoning never reads it (it only sees its belief).
         self.base_error = np.zeros(3)
@@ -87,6 +91,7 @@ class Executive:
         # What the planner assumes of the object's joints: every part closed (each is pushed back
         # before the next move). Never the simulator's joint state.
         self.believed_parts: dict[str, float] = {}
+        self.retreat: list[np.ndarray] = []  # the way the last rescan of an opened state left the part (return_to reverses it)
         self.q_ref = self.q().copy()
         self._send(self.q_ref, np.zeros(self.n))
 
@@ -331,9 +336,18 @@ class Executive:
         may lie on the part just moved (``motion_fit.disturbed``): they differ between the states and
         stay out of the registration (with them, an open fridge door turned the scan by degrees)."""
         eye, target = c0.camera_poses[0][:3, 3], (c0.points.min(0) + c0.points.max(0)) / 2
-        # The planner's object is closed, but the part just pulled stands open beside the arm:
-        # back straight away from it before the arm folds and the base drives.
-        self.move_to(self.backed_off(self.q()), patience=1.0)
+        # The planner's object is closed, but the part just pulled stands open beside the arm: back
+        # straight away from it, fold the arm, drive straight out from the object's front to the
+        # viewpoint's distance, and only there across (a diagonal drive knocked a wide-open door shut).
+        q_back = self.backed_off(self.q())
+        q_out = self.backed_off(self.q(), fold=True)
+        front = np.array([eye[0] - target[0], eye[1] - target[1], 0.0])
+        front /= np.linalg.norm(front)
+        xy = np.array([*q_out[self.base[:2]], 0.0])
+        q_out[self.base[:2]] += (max(np.dot(eye - xy, front), 0.0) * front)[:2]
+        self.retreat = [q_back, self.backed_off(self.q(), fold=True), q_out]
+        for q in self.retreat:
+            self.move_to(q, patience=1.0)
         if not self.drive_to_view(eye, target):
             raise InputError("no collision-free way back to the first viewpoint for the scan of the opened state")
         self.localise(c0, moved)
@@ -349,20 +363,25 @@ class Executive:
                           normals=(scan.normals @ T[:3, :3].T).astype(np.float32), camera_poses=T @ scan.camera_poses)
 
     def backed_off(self, q: np.ndarray, fold: bool = False) -> np.ndarray:
-        """``q`` with the base moved BACK_OFF straight backward (away from what it faces), the arm folded or as it is."""
+        """``q`` with the base moved BACK_OFF straight away from what the cup faces, the arm folded or as it is."""
         q = q.copy()
-        x, y, th = q[self.base]
-        q[self.base[0]], q[self.base[1]] = x - BACK_OFF * np.cos(th), y - BACK_OFF * np.sin(th)
+        axis = self.scene.cup_pose(q)[1]
+        away = -np.array([axis[0], axis[1]])
+        if np.linalg.norm(away) < 0.3:  # the cup points down or up: back away along the base's heading
+            away = -np.array([np.cos(q[self.base[2]]), np.sin(q[self.base[2]])])
+        q[self.base[:2]] += BACK_OFF * away / np.linalg.norm(away)
         if fold:
             q[[self.scene.idx[j] for j in ARM_JOINTS]] = TUCKED_ARM
         return q
 
     def return_to(self, q_back: np.ndarray, point: np.ndarray, pull_dir: np.ndarray, c_ref: Scan | None) -> str | None:
         """Come back to ``q_back`` (where the cup let go of an opened part) the way ``rescan_object``
-        left: to BACK_OFF behind it with the arm folded, unfold there, and drive straight in with the
-        arm as it was, so that the arm never sweeps through the open part the planner does not know of."""
-        if not self.move_to(self.backed_off(q_back, fold=True)) or not self.move_to(self.backed_off(q_back)):
-            return "no way back behind the part"
+        left it, in reverse: out in front, BACK_OFF behind the part with the arm folded, unfold there,
+        and drive straight in with the arm as it was, so that the arm never sweeps through the open
+        part the planner does not know of."""
+        for q in self.retreat[::-1]:
+            if not self.move_to(q):
+                return "no way back behind the part"
         return self.reach_from(q_back, point, pull_dir, c_ref, fold=False)
 
     def scan_object(self, n_points: int | None = None, look: bool = True) -> Scan:
@@ -396,9 +415,9 @@ class Executive:
         self.q_ref[self.base] += correction
         return correction
 
-    def pull(self, pull_dir: np.ndarray) -> PullRecord:
+    def pull(self, pull_dir: np.ndarray, max_travel: float = np.inf) -> PullRecord:
+        """The compliant pull with the paper's stop rule; it also ends once the cup travelled ``max_travel``."""
         c = self.config
-        suction = self.world.suction
         d = np.asarray(pull_dir, float) / np.linalg.norm(pull_dir)
         rec = PullRecord()
         ref, _ = self.cup()
@@ -407,8 +426,7 @@ class Executive:
         next_scan = t0 + PAPER.rescan_period_s
         recent: list[float] = []
         while True:
-            p, _ = self.cup()
-            rec.cup_path.append(p.tolist())
+            p = self.record(rec)
             if len(rec.cup_path) > WINDOW:
                 # The motion itself steers the pull (DESIGN.md section 8), from the displacement over a
                 # short window and only while the part moves forward: a stalled or recoiling part must
@@ -426,16 +444,8 @@ class Executive:
             self._send(self.q_ref, np.zeros(self.n), cup_target=ref, pull_dir=d, k_along=c.k_along,
                        k_across=c.k_across, f_max=c.f_max)
             self._step()
-            force = suction.holding_force(self.context)
-            rec.max_force = max(rec.max_force, force)
-            if force > suction.config.max_force:
-                suction.release(self.context)
-                rec.reason = f"suction lost at {force:.0f} N"
-                break
-            recent.append(force)
-            steady = float(np.median(recent[-GUARD_TICKS:]))  # transients at the start of a motion do not count
-            if len(recent) >= GUARD_TICKS and steady > c.force_guard * suction.config.max_force:
-                rec.reason = f"force guard at {steady:.0f} N"  # the part or the arm resists: stop, still holding
+            rec.reason = self._force_stop(rec, recent)
+            if rec.reason:
                 break
             if self.now() >= next_scan:
                 cloud = self.head_cloud()
@@ -448,27 +458,120 @@ class Executive:
             if self.now() - t0 > c.time_limit:
                 rec.reason = "time limit"
                 break
+            if np.linalg.norm(p - np.asarray(rec.cup_path[0])) > max_travel:
+                rec.reason = f"travelled {max_travel:.2f} m: enough to fit the motion"
+                break
         rec.sim_s = self.now() - t0
         return rec
 
-    def push_back(self, cup_path: np.ndarray, overshoot: float = 0.015) -> None:
-        """Drive the cup back along the recorded path, then a little past its start to seat the part."""
+    def push_back(self, rec: PullRecord, overshoot: float = 0.015) -> None:
+        """Drive the cup back along the recorded path, the base and torso back along theirs, then the
+        cup a little past its start to seat the part."""
         c = self.config
-        path = np.asarray(cup_path)[::-1]
+        path, body = np.asarray(rec.cup_path)[::-1], np.asarray(rec.body_path)[::-1]
         end_dir = path[-1] - path[max(len(path) - 5, 0)]
         if np.linalg.norm(end_dir) > 1e-6:
             path = np.vstack([path, path[-1] + overshoot * end_dir / np.linalg.norm(end_dir)])
-        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
-        s = np.concatenate([[0.0], np.cumsum(seg)])
+            body = np.vstack([body, body[-1]])
+        s = _arc_length(path)
         t0 = self.now()
         while True:
-            along = (self.now() - t0) * c.restore_speed
-            target = np.array([np.interp(min(along, s[-1]), s, path[:, k]) for k in range(3)])
-            self._send(self.q_ref, np.zeros(self.n), cup_target=target, pull_dir=np.array([1.0, 0, 0]),
+            along = min((self.now() - t0) * c.restore_speed, s[-1])
+            q_ref = self.q_ref.copy()
+            q_ref[self.body] = _along(s, body, along)
+            self._send(q_ref, np.zeros(self.n), cup_target=_along(s, path, along), pull_dir=np.array([1.0, 0, 0]),
                        k_along=700.0, k_across=700.0, f_max=35.0)
             self._step()
-            if along > s[-1] + 0.05:
+            if (self.now() - t0) * c.restore_speed > s[-1] + 0.05:
                 break
+        self.q_ref = q_ref
+
+    def record(self, rec: PullRecord) -> np.ndarray:
+        """Append the cup tip and the base/torso (the robot's own kinematics) to ``rec``; the cup tip."""
+        q = self.q()
+        p, _ = self.scene.cup_pose(q)
+        rec.cup_path.append(p.tolist())
+        rec.body_path.append(q[self.body].tolist())
+        return p
+
+    def _force_stop(self, rec: PullRecord, recent: list[float]) -> str:
+        """Why the pull must stop on the cup's force ("" when it need not): above the cup's holding
+        limit the cup is torn off; a steady force above the guard means the part or the arm resists."""
+        suction = self.world.suction
+        force = suction.holding_force(self.context)
+        rec.max_force = max(rec.max_force, force)
+        if force > suction.config.max_force:
+            suction.release(self.context)
+            return f"suction lost at {force:.0f} N"
+        recent.append(force)
+        steady = float(np.median(recent[-GUARD_TICKS:]))  # transients at the start of a motion do not count
+        if len(recent) >= GUARD_TICKS and steady > self.config.force_guard * suction.config.max_force:
+            return f"force guard at {steady:.0f} N"  # stop, still holding
+        return ""
+
+    # --- informed opening (issue 8) ---------------------------------------------------------
+    def plan_opening(self, points: np.ndarray, tangents: np.ndarray) -> list[np.ndarray]:
+        """Whole-body IK along the opening's cup waypoints, each warm-started from the last, the base
+        free to drive a little per step: the reachable prefix of the path, as robot q's."""
+        c = self.opening
+        arm = [self.scene.idx[j] for j in ARM_JOINTS]
+        q_prev, plan = self.q(), []
+        posture = q_prev[arm]  # the arm keeps the posture it pulled with; the base carries it along the path
+        for p, t in zip(points, tangents):
+            x, y, th = q_prev[self.base]
+            box = ((x - c.base_step, x + c.base_step), (y - c.base_step, y + c.base_step), (th - c.base_yaw_step, th + c.base_yaw_step))
+            nominal = q_prev.copy()
+            nominal[arm] = posture
+            q = self.scene.solve_ik(p, -t, q_prev, base_box=box, angle_tol_deg=5.0, min_distance=0.0, q_nominal=nominal)
+            if q is None or np.max(np.abs(q[arm] - q_prev[arm])) > 0.6:
+                break
+            plan.append(q)
+            q_prev = q
+        return plan
+
+    def open_along(self, points: np.ndarray, tangents: np.ndarray, rec: PullRecord) -> str:
+        """Open the held part further along the planned waypoints: the cup tracks them compliantly a
+        little ahead of its own progress while the base and torso follow the whole-body plan at that
+        progress; appends to ``rec`` and returns why it stopped ("" at the end of the waypoints)."""
+        c = self.opening
+        plan = self.plan_opening(points, tangents)
+        if not plan:
+            return "no whole-body pose follows the fitted motion further"
+        path = np.vstack([self.cup()[0], points[:len(plan)]])
+        dirs = np.vstack([tangents[:1], tangents[:len(plan)]])
+        body = np.vstack([self.q()[self.body], np.asarray(plan)[:, self.body]])
+        s = _arc_length(path)
+        progress = ref_s = best = 0.0
+        t0 = t_best = self.now()
+        recent: list[float] = []
+        while True:
+            p = self.record(rec)
+            near = np.flatnonzero((s >= progress - 0.02) & (s <= progress + 0.15))
+            k = near[np.argmin(np.linalg.norm(path[near] - p, axis=1))]
+            if k + 1 < len(s):  # the cup's progress: its projection on the nearest segment
+                seg = path[k + 1] - path[k]
+                progress = max(progress, s[k] + float(np.clip(np.dot(p - path[k], seg) / np.dot(seg, seg), 0, 1)) * (s[k + 1] - s[k]))
+            else:
+                progress = s[-1]
+            ref_s = min(ref_s + c.speed * TICK, progress + c.lead, s[-1])
+            d = _along(s, dirs, ref_s)
+            q_ref = self.q_ref.copy()
+            q_ref[self.body] = _along(s, body, progress)
+            self._send(q_ref, np.zeros(self.n), cup_target=_along(s, path, ref_s), pull_dir=d / np.linalg.norm(d),
+                       k_along=self.config.k_along, k_across=self.config.k_across, f_max=self.config.f_max, k_rot=c.k_rot)
+            self._step()
+            self.q_ref = q_ref
+            why = self._force_stop(rec, recent)
+            if why:
+                return why
+            if progress > best + c.stall_m:
+                best, t_best = progress, self.now()
+            elif self.now() - t_best > c.stall_s:
+                return f"the part stopped moving {progress:.2f} m along the planned opening"
+            if progress >= s[-1] - 0.01:
+                return "" if len(plan) == len(points) else "the robot can follow the fitted motion no further"
+            if self.now() - t0 > c.time_limit:
+                return "time limit of the informed opening"
 
     def release_and_retreat(self) -> None:
         self.world.suction.release(self.context)
@@ -500,6 +603,15 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06)
     if np.linalg.norm(T[:2, 3]) > MAX_SHIFT or abs(np.degrees(yaw)) > MAX_YAW_DEG:
         return np.eye(4)
     return T
+
+
+def _arc_length(path: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+
+
+def _along(s: np.ndarray, values: np.ndarray, at: float) -> np.ndarray:
+    """Linear interpolation of per-sample ``values`` (N, k) at arc length ``at``."""
+    return np.array([np.interp(at, s, values[:, k]) for k in range(values.shape[1])])
 
 
 def _unmoved(points: np.ndarray, moved: Callable[[np.ndarray], np.ndarray] | None) -> np.ndarray:

@@ -10,9 +10,9 @@ from drake_recon.objects.source import ObjectSource
 from conftest import scan_with
 
 
-@pytest.mark.parametrize("cup", ["force", "constraint"])
-def test_oracle_interaction_opens_fits_and_restores_a_drawer(tmp_path, capsys, cup):
-    assert main(["interact", "--category", "table", "--seed", "2", "--oracle", "--cup", cup, "--out", str(tmp_path)]) == 0
+@pytest.mark.parametrize("cup, opening", [("force", "informed"), ("constraint", "single")])
+def test_oracle_interaction_opens_fits_and_restores_a_drawer(tmp_path, capsys, cup, opening):
+    assert main(["interact", "--category", "table", "--seed", "2", "--oracle", "--cup", cup, "--opening", opening, "--out", str(tmp_path)]) == 0
     report = json.loads((tmp_path / "interact.json").read_text())
     assert report["oracle"] is True and "ORACLE" in report["note"] and report["cup_model"] == cup
     assert "ORACLE MODE" in capsys.readouterr().err
@@ -22,6 +22,14 @@ def test_oracle_interaction_opens_fits_and_restores_a_drawer(tmp_path, capsys, c
     assert part["opened_fraction"] > 0.3
     assert report["success_rate"] == 1.0
     assert (tmp_path / "replay.html").stat().st_size > 10000  # the Meshcat replay, self-contained
+
+
+def test_the_informed_opening_follows_a_fridge_door_to_its_limit_and_closes_it_again(tmp_path):
+    # The paper's single pull stops at about a third of this door's range: the arm runs out of reach.
+    report = interact(ObjectSource(category="refrigerator", seed=0), tmp_path, replay=False, quiet=True, oracle=True)
+    part = report["parts"][0]
+    assert part["opened_fraction"] > 0.9 and part["restored"] and part["type_correct"]
+    assert part["errors"]["angle_deg"] < 1.0 and "informed" in part["actions"][-1]
 
 
 def test_a_locked_part_is_reported_and_the_run_goes_on(tmp_path):

@@ -1,8 +1,11 @@
+import dataclasses as dc
+
 import numpy as np
 import pytest
 
 from drake_recon.metrics import axis_errors
-from planning.motion_fit import fit_motion, resample
+from planning.motion_fit import FittedMotion, fit_motion, resample
+from planning.opening import OpeningConfig, opening_path
 
 
 def _arc(center, axis, radius, a0, a1, n=300, noise=0.0, seed=0):
@@ -62,3 +65,21 @@ def test_the_swept_region_holds_the_open_and_closed_door_and_not_the_far_side():
     assert disturbed(fit, start, np.stack([closed, opened, behind_hinge, far])).tolist() == [True, True, False, False]
     drawer = FittedMotion("prismatic", start, np.array([1.0, 0.0, 0.0]), 0.3, 0.0, np.inf)
     assert disturbed(drawer, start, np.stack([start + [0.2, 0, 0], start + [0.005, 0.3, 0], start - [0.1, 0, 0]])).tolist() == [True, False, False]
+
+
+def test_the_opening_path_continues_the_fitted_arc_and_line_chunk_by_chunk():
+    config = OpeningConfig(chunk_deg=30.0, step_deg=3.0, door_cap_deg=120.0, chunk_m=0.12, step_m=0.015, drawer_max_m=0.3)
+    door = FittedMotion("revolute", np.array([0.0, 0.0, 0.5]), np.array([0, 0, 1.0]), 0.3, 0.0, 0.6)
+    cup = np.array([0.6 * np.cos(0.3), 0.6 * np.sin(0.3), 0.9])
+    points, tangents, last = opening_path(door, cup, config)
+    assert len(points) == 10 and not last  # 30 degrees in 3 degree steps; 120 is farther
+    assert np.allclose(np.hypot(points[:, 0], points[:, 1]), 0.6) and np.allclose(points[:, 2], 0.9)
+    assert np.allclose(np.arctan2(points[-1, 1], points[-1, 0]), 0.3 + np.deg2rad(30))  # onward, in the opening sense
+    assert np.allclose(np.einsum("ij,ij->i", tangents, points - [0, 0, 0.9]), 0, atol=1e-9)  # along the arc
+    assert np.all(np.cross(points - [0, 0, 0.9], tangents)[:, 2] > 0)
+    nearly = dc.replace(door, range=np.deg2rad(110))
+    assert opening_path(nearly, cup, config)[2]  # the last chunk
+    drawer = FittedMotion("prismatic", np.zeros(3), np.array([1.0, 0, 0]), 0.25, 0.0, np.inf)
+    points, tangents, last = opening_path(drawer, np.array([0.25, 0, 0.5]), config)
+    assert last and len(points) == 3 and np.allclose(points[-1], [0.295, 0, 0.5]) and np.allclose(tangents, [1.0, 0, 0])
+    assert not len(opening_path(dc.replace(drawer, range=0.3), np.zeros(3), config)[0])

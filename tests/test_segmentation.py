@@ -11,7 +11,7 @@ from drake_recon.cli import main
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
-from perception.cloud_update import Cloud, merge, part_cloud, undo_motion, update_static
+from perception.cloud_update import Cloud, merge, opened_amount, part_cloud, undo_motion, update_static
 from perception.segmentation_data import MOVING, REVEALED, STATIC, SegmentationDataConfig, make_pair, object_pairs
 from perception.segmentation_net import VARIANTS, SegmentationNet, SegmentationNetConfig
 from perception.systems import SegmentationSystem, point_cloud
@@ -142,6 +142,19 @@ def test_undo_motion_inverts_a_door_swing_and_a_drawer_pull():
     assert np.allclose(back.points, rest.points) and np.allclose(back.normals, rest.normals)
     pulled = Cloud(rest.points + 0.3 * np.array([1.0, 0, 0]), rest.normals)
     assert np.allclose(undo_motion(pulled, "prismatic", origin, [2.0, 0, 0], 0.3).points, rest.points)
+
+
+def test_the_opened_amount_comes_from_the_scans_when_the_part_swung_on():
+    rng = np.random.default_rng(1)
+    door = np.column_stack([np.zeros(400), rng.uniform(0, 0.5, 400), rng.uniform(0, 0.8, 400)])  # a panel, hinge on z at y = 0
+    c0 = Cloud(door, np.tile([-1.0, 0, 0], (400, 1)))
+    R = Rotation.from_rotvec([0, 0, -1.1]).as_matrix()  # it stood open by 1.1 rad at the scan; the cup saw 0.99
+    c1 = Cloud(door @ R.T, c0.normals @ R.T)
+    labels = np.full(400, MOVING)
+    amount = opened_amount(c0, labels, c1, labels, "revolute", np.zeros(3), np.array([0, 0, -1.0]), 0.99)
+    assert amount == pytest.approx(1.1, abs=np.deg2rad(1.0))
+    # Where the scans cannot tell (too few points), the cup's figure stands.
+    assert opened_amount(c0, labels * 0, c1, labels, "revolute", np.zeros(3), np.array([0, 0, -1.0]), 0.99) == 0.99
 
 
 def test_update_removes_the_part_adds_the_revealed_interior_and_deduplicates():

@@ -1,0 +1,60 @@
+"""Informed opening (issue 8): after the first pull has been fitted, the rest of the opening
+follows the fitted arc or line instead of the paper's single compliant pull.
+
+``opening_path`` turns the fitted motion M and where the cup holds the part now into
+waypoints for the cup with the local pull direction; the executive plans whole-body IK
+along them (the base drives while the arm holds the part) and tracks them compliantly.
+"""
+
+from __future__ import annotations
+
+import dataclasses as dc
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from drake_recon.config import DOOR_CAP_DEG
+from planning.motion_fit import FittedMotion
+
+OPENINGS = ("informed", "single")
+
+
+@dc.dataclass
+class OpeningConfig:
+    mode: str = "informed"  # or "single": the paper's one compliant pull
+    first_pull_m: float = 0.12  # the first pull hands over once the cup travelled this far: enough to fit, before the arm's reach
+    chunk_deg: float = 30.0  # the opening is planned this far ahead, then refitted on the whole path and planned again
+    chunk_m: float = 0.12  # ... for a line
+    door_cap_deg: float = DOOR_CAP_DEG  # doors open to this angle from closed at most
+    drawer_max_m: float = 0.6  # drawers: beyond this much travel in total, stop
+    step_deg: float = 3.0  # waypoint spacing along an arc
+    step_m: float = 0.015  # ... along a line
+    speed: float = 0.08  # m/s of the tracked reference along the path
+    lead: float = 0.05  # m the reference runs ahead of the cup's progress
+    stall_s: float = 1.5  # no progress for this long: the part reached its limit
+    stall_m: float = 0.01  # progress below this over stall_s counts as none
+    time_limit: float = 25.0  # s of simulated tracking
+    k_rot: float = 25.0  # N m/rad: the cup axis held along the path's normal (at 8, the gripper tilted 12 degrees and leaned on a door)
+    base_step: float = 0.12  # m the base may move between consecutive waypoints
+    base_yaw_step: float = 0.25  # rad, likewise
+
+
+def opening_path(fit: FittedMotion, cup: np.ndarray, config: OpeningConfig) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Cup waypoints (N, 3) from ``cup`` (where it holds the part now, world) onward along the
+    fitted motion, one chunk of it, and the unit pull direction at each; and whether the chunk
+    reaches the configured full opening. No waypoints when the part is already open that far."""
+    a = fit.direction / np.linalg.norm(fit.direction)
+    if fit.type == "prismatic":
+        remaining = config.drawer_max_m - fit.range
+        n = int(min(remaining, config.chunk_m) / config.step_m + 1e-6)
+        s = np.arange(1, n + 1) * config.step_m
+        return cup + np.outer(s, a), np.tile(a, (len(s), 1)), remaining <= config.chunk_m
+    remaining = np.deg2rad(config.door_cap_deg) - fit.range
+    step = np.deg2rad(config.step_deg)
+    n = int(min(remaining, np.deg2rad(config.chunk_deg)) / step + 1e-6)
+    angles = np.arange(1, n + 1) * step
+    R = Rotation.from_rotvec(np.outer(angles, a))
+    points = fit.origin + R.apply(cup - fit.origin)
+    radial = points - fit.origin
+    tangents = np.cross(a, radial)  # right-handed about the axis: the opening direction
+    return points, tangents / np.linalg.norm(tangents, axis=1, keepdims=True), remaining <= np.deg2rad(config.chunk_deg)
