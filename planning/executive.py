@@ -3,7 +3,9 @@
 Approach (base placement, IK, a collision-checked joint path, a straight approach and the
 paper's extra press to seal the cup), the compliant pull with the paper's stop rule
 (rescan every t = 3 s, stop when consecutive scans differ by less than 1.5e-3 Chamfer),
-hold, push back along the recorded path, release and retreat. Everything it decides
+the informed opening along the fitted motion with the base following (``open_along``;
+the base carries no fresh odometry error there, it drives a few centimetres per step
+under the arm), hold, push back along the recorded path, release and retreat. Everything it decides
 comes from the robot's own state and its head camera; ground truth is never read here.
 """
 
