@@ -178,7 +178,7 @@ class Outcome:
     entry: dict
     fit: FittedMotion | None = None
     q_open: dict | None = None  # joint positions at the end of the opening (evaluation only)
-    q_single: dict | None = None  # ... at the end of the first pull, before the informed opening
+    q_first_pull: dict | None = None  # ... at the end of the first pull, before the informed opening
     q_after: dict | None = None  # ... after the restore (evaluation only)
     timing: dict = dc.field(default_factory=dict)
 
@@ -225,8 +225,10 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
         del rec.cup_path[-TRIM_END:], rec.body_path[-TRIM_END:]
     o.fit = fit_motion(np.asarray(rec.cup_path[TRIM_START:]), exe.scale_norm)  # the first ticks carry the seal's settling
     if informed:
-        o.q_single = o.q_open
+        o.q_first_pull = o.q_open
+        ti = time.perf_counter()
         entry["informed"] = _open_further(exe, world, o.fit, rec)
+        o.timing["informed_s"] = time.perf_counter() - ti
         o.q_open = world.joint_positions(exe.context)
         o.fit = fit_motion(np.asarray(rec.cup_path[TRIM_START:]), exe.scale_norm)  # the longer path fits better
         say(f"  {label}: informed opening: {entry['informed']}")
@@ -296,7 +298,7 @@ def _fitted_part(gt: GroundTruth, part: PartTruth, actions: list[dict], o: Outco
             "fitted": o.fit.to_dict(), "type_correct": o.fit.type == j.type,
             "ground_truth": {"type": j.type, "origin": j.origin_world, "direction": j.direction_world, "range": joint_range},
             "errors": errors, "opened": o.q_open[part.name] - j.lower, "opened_fraction": opened,
-            "opened_fraction_single": opened_share(part, o.q_single or o.q_open),
+            "opened_fraction_first_pull": opened_share(part, o.q_first_pull or o.q_open),
             "range_error": abs(o.fit.range - (o.q_open[part.name] - j.lower)),  # rad or m, as the joint
             "restored": bool(abs(o.q_after[part.name] - j.lower) < 0.03 * joint_range + 1e-3), "closed_at": o.q_after[part.name],
             "timing": {**o.timing, "total_s": time.perf_counter() - t0}}
@@ -329,7 +331,7 @@ def _oracle_parts(exe: Executive, world: World, gt: GroundTruth, c0: Scan, rng, 
         if result is None:
             opened = opened_share(part, world.joint_positions(exe.context))
             result = {"part": part.name, "kind": part.kind, "success": False, "actions": attempts,
-                      "opened_fraction": opened, "opened_fraction_single": opened,
+                      "opened_fraction": opened, "opened_fraction_first_pull": opened,
                       "reason": attempts[-1]["result"] if attempts else "no candidate action",
                       "timing": {"total_s": time.perf_counter() - t0}}
         results.append(result)
