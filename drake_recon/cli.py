@@ -81,6 +81,12 @@ def cmd_interact(args) -> None:
              oracle=args.oracle, model=Path(args.model), opening=OpeningConfig(mode=args.opening))
 
 
+def cmd_reach(args) -> None:
+    from drake_recon.reach_job import reach
+
+    reach(_source(args), Path(args.out), points_per_part=args.points_per_part, sweep=args.sweep, quiet=args.quiet)
+
+
 def cmd_reconstruct(args) -> None:
     from drake_recon.reconstruct_job import reconstruct
     from drake_recon.reconstruction import ReconstructConfig
@@ -178,6 +184,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--out", required=True)
     p.set_defaults(func=cmd_interact)
+
+    p = sub.add_parser("reach", help="where must the robot stand: maps of the base poses that reach each action (PNG, CSV)")
+    _object_args(p)
+    p.add_argument("--points-per-part", type=int, default=2, help="action points studied on each movable part")
+    p.add_argument("--sweep", action="store_true", help="instead: action heights along the object's front x base distances")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--out", required=True)
+    p.set_defaults(func=cmd_reach)
 
     p = sub.add_parser("reconstruct", help="the whole method: interact, segment, complete, mesh; writes the twin and report")
     _object_args(p)

@@ -170,3 +170,71 @@ def model_picture(meshes: list, axes: list[tuple[np.ndarray, np.ndarray, str]], 
     fig.tight_layout()
     fig.savefig(out, dpi=100)
     plt.close(fig)
+
+
+REACH_COLORS = ("#2ca02c", "#d62728", "#ff7f0e", "#9467bd")  # reachable, no approach IK, cannot follow, effort
+
+
+def reach_picture(footprint: np.ndarray, maps: list, labels: list[str], out: Path, title: str = "") -> None:
+    """Top view per action: the object's footprint (grey), the action point and its pull (black
+    arrow), and every base pose of the grid coloured by its outcome (reasons in the legend)."""
+    from planning.reachability import REASONS
+
+    n = len(maps)
+    cols = min(n, 3)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 4.8 * rows), squeeze=False)
+    for ax, m, label in zip(axes.ravel(), maps, labels):
+        ax.scatter(footprint[:, 0], footprint[:, 1], s=1, c="0.7")
+        b = m.base.reshape(-1, 3)
+        ax.scatter(b[:, 0], b[:, 1], c=[REACH_COLORS[k] for k in m.outcome.ravel()], s=28, marker="s")
+        ax.annotate("", m.point[:2] + 0.3 * m.direction[:2], m.point[:2], arrowprops={"arrowstyle": "->", "lw": 2})
+        ax.plot(*m.point[:2], "k*", ms=12)
+        ax.set_aspect("equal")
+        ax.set_title(f"{label}: {100 * m.reachable_share:.0f} % of poses, {m.seconds:.1f} s", fontsize=9)
+        ax.set_xlabel("x (m)"), ax.set_ylabel("y (m)")
+    for ax in axes.ravel()[n:]:
+        ax.axis("off")
+    handles = [plt.Line2D([], [], marker="s", ls="", color=c, label=r) for c, r in zip(REACH_COLORS, REASONS)]
+    fig.legend(handles=handles, loc="lower center", ncol=len(REASONS), fontsize=9)
+    fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.05, 1, 0.95))
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def reach_points_picture(points: np.ndarray, shares: np.ndarray, cloud: np.ndarray, out: Path, title: str = "") -> None:
+    """Front view of the object with every studied action point coloured by the share of base poses that reach it."""
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.scatter(cloud[:, 1], cloud[:, 2], s=1, c="0.75")
+    sc = ax.scatter(points[:, 1], points[:, 2], c=shares, cmap="viridis", vmin=0, vmax=1, s=90, edgecolors="k")
+    fig.colorbar(sc, ax=ax, label="share of base poses that reach it")
+    ax.set_aspect("equal"), ax.set_xlabel("y (m)"), ax.set_ylabel("z (m)")
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def reach_sweep_picture(heights: np.ndarray, distances: np.ndarray, outcome: np.ndarray, margin: np.ndarray, out: Path,
+                        title: str = "") -> None:
+    """The sweep: action height x base distance, coloured by outcome, the effort margin written where reached."""
+    from matplotlib.colors import ListedColormap
+
+    from planning.reachability import REASONS
+
+    fig, ax = plt.subplots(figsize=(1.0 + 0.55 * len(distances), 1.5 + 0.4 * len(heights)))
+    ax.imshow(outcome, origin="lower", cmap=ListedColormap(REACH_COLORS), vmin=-0.5, vmax=len(REASONS) - 0.5, aspect="auto")
+    for i in range(len(heights)):
+        for j in range(len(distances)):
+            if outcome[i, j] == 0:
+                ax.text(j, i, f"{margin[i, j]:.2f}", ha="center", va="center", fontsize=6)
+    ax.set_xticks(range(len(distances)), [f"{d:.1f}" for d in distances], fontsize=7)
+    ax.set_yticks(range(len(heights)), [f"{h:.2f}" for h in heights], fontsize=7)
+    ax.set_xlabel("base distance behind the point (m)"), ax.set_ylabel("action point height (m)")
+    handles = [plt.Line2D([], [], marker="s", ls="", color=c, label=r) for c, r in zip(REACH_COLORS, REASONS)]
+    ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, fontsize=7)
+    ax.set_title(title + "\n(numbers: effort margin, 1 - max |tau| / limit)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)

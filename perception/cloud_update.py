@@ -20,6 +20,7 @@ from perception.segmentation_data import MOVING, REVEALED
 
 VOXEL = 0.005  # m; about the scans' point spacing on a 1 m object at 8,192 points
 OUTLIER_NEIGHBOURS, OUTLIER_RADIUS = 3, 0.04  # m; isolated points, several scan spacings from any other
+NEAR_P0 = 0.05  # m; P1 moved back lies this close to P0 (a part's thickness) or was mislabelled
 
 
 @dc.dataclass
@@ -99,6 +100,12 @@ def without_outliers(cloud: Cloud) -> Cloud:
 
 def part_cloud(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str, origin: np.ndarray,
                direction: np.ndarray, amount: float, voxel: float = VOXEL) -> Cloud:
-    """P0 plus P1 brought into the rest pose, de-duplicated, outliers removed."""
+    """P0 plus P1 brought into the rest pose, de-duplicated, outliers removed. Of P1, only points that
+    land within NEAR_P0 of P0 are kept: a door's inner face does, while static points mislabelled as
+    moving are carried by the whole motion (a fridge door opened to 111 degrees swung its
+    mislabelled shelves a metre away, E_recon CD 75)."""
+    p0 = c0.subset(labels0 == MOVING)
     moved_back = undo_motion(c1.subset(labels1 == MOVING), joint_type, origin, direction, amount)
-    return without_outliers(merge(c0.subset(labels0 == MOVING), moved_back, voxel))
+    if len(p0) >= 30 and len(moved_back):
+        moved_back = moved_back.subset(cKDTree(p0.points).query(moved_back.points)[0] < NEAR_P0)
+    return without_outliers(merge(p0, moved_back, voxel))

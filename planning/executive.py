@@ -207,7 +207,7 @@ class Executive:
                 q_pre = self.scene.solve_ik(pre, -d, q_seed, base_box=box)
                 if q_pre is None:
                     continue
-                if self._follows(q_pre, path_check, -d):
+                if self.scene.follow(q_pre, path_check, -d) is not None:
                     return q_pre
         return None
 
@@ -249,19 +249,6 @@ class Executive:
             return "no collision-free arm path to the pre-contact pose"
         miss = float(np.linalg.norm(self.cup()[0] - pre))
         return None if miss < 0.02 else f"the cup stopped {100 * miss:.0f} cm short of the pre-contact pose"
-
-    def _follows(self, q_start: np.ndarray, points, cup_axis: np.ndarray, max_step: float = 0.6, margin: float = 0.08) -> bool:
-        """Whether the arm can follow ``points`` continuously from ``q_start`` with the base fixed:
-        warm-started IK, each solution close to the last and clear of the joint limits."""
-        q_prev = q_start
-        arm = [self.scene.idx[j] for j in ARM_JOINTS]
-        lo, hi = self.scene.q_lo[arm] + margin, self.scene.q_hi[arm] - margin
-        for p in points:
-            q = self.scene.solve_ik(p, cup_axis, q_prev, fix_base=True, angle_tol_deg=60.0, min_distance=0.0, q_nominal=q_prev)
-            if q is None or np.max(np.abs(q - q_prev)) > max_step or np.any(q[arm] < lo) or np.any(q[arm] > hi):
-                return False
-            q_prev = q
-        return True
 
     def _toward_robot(self, point) -> np.ndarray:
         q = self.q()

@@ -149,6 +149,20 @@ class PlanningScene:
             return None
         return result.GetSolution(q)[s:s + self.n]
 
+    def follow(self, q_start: np.ndarray, points, cup_axis: np.ndarray, max_step: float = 0.6, margin: float = 0.08) -> list | None:
+        """The robot q's along ``points`` from ``q_start`` with the base fixed (warm-started IK, each
+        solution close to the last and clear of the joint limits), or None where the arm cannot follow."""
+        q_prev, qs = q_start, []
+        arm = [self.idx[j] for j in ARM_JOINTS]
+        lo, hi = self.q_lo[arm] + margin, self.q_hi[arm] - margin
+        for p in points:
+            q = self.solve_ik(p, cup_axis, q_prev, fix_base=True, angle_tol_deg=60.0, min_distance=0.0, q_nominal=q_prev)
+            if q is None or np.max(np.abs(q - q_prev)) > max_step or np.any(q[arm] < lo) or np.any(q[arm] > hi):
+                return None
+            qs.append(q)
+            q_prev = q
+        return qs
+
     # --- joint paths ----------------------------------------------------------------------
     def plan_path(self, q_start: np.ndarray, q_goal: np.ndarray, step: float = 0.05) -> JointPath | None:
         """A collision-checked joint path; folds the arm first when the direct one collides; None

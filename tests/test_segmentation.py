@@ -157,6 +157,18 @@ def test_the_opened_amount_comes_from_the_scans_when_the_part_swung_on():
     assert opened_amount(c0, labels * 0, c1, labels, "revolute", np.zeros(3), np.array([0, 0, -1.0]), 0.99) == 0.99
 
 
+def test_the_part_cloud_drops_static_points_mislabelled_as_moving():
+    rng = np.random.default_rng(2)
+    door = np.column_stack([np.zeros(400), rng.uniform(0, 0.5, 400), rng.uniform(0, 0.8, 400)])
+    R = Rotation.from_rotvec([0, 0, -1.9]).as_matrix()
+    shelf = np.column_stack([rng.uniform(-0.5, -0.1, 60), rng.uniform(0.1, 0.4, 60), np.full(60, 0.4)])  # inside, dense
+    c0 = Cloud(door, np.tile([1.0, 0, 0], (400, 1)))
+    c1 = Cloud(np.vstack([door @ R.T, shelf]), np.tile([1.0, 0, 0], (460, 1)))
+    part = part_cloud(c0, np.full(400, MOVING), c1, np.full(460, MOVING), "revolute", np.zeros(3), [0, 0, -1.0], 1.9)
+    assert np.abs(part.points[:, 0]).max() < 0.01  # the door's points only: the shelf, carried 1.9 rad back, is gone
+    assert len(part) > 400
+
+
 def test_update_removes_the_part_adds_the_revealed_interior_and_deduplicates():
     c0 = Cloud(np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]]), np.tile([0, 0, 1.0], (3, 1)))
     c1 = Cloud(np.array([[0.001, 0, 0], [5.0, 0, 0], [3.0, 0, 0]]), np.tile([0, 1.0, 0], (3, 1)))
