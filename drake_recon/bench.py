@@ -32,6 +32,7 @@ from planning.opening import OPENINGS, OpeningConfig
 
 SCAN_TARGET_S = 1.0
 WORKERS = 2  # the machine's cores
+HARD_VARIANTS = ("sliding", "nested")  # issue 8's hard parts (storage only), with the informed opening
 
 
 def bench_scan(split: str, per_category: int, work: Path, out: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
@@ -93,17 +94,18 @@ class InteractJob:
     cup: str = "force"
     model: str | None = None
     opening: str = "informed"
+    variant: str = "default"
 
     @property
     def name(self) -> str:
-        return f"{self.category}_{self.seed}_{self.cup}_{Path(self.model).stem if self.model else 'oracle'}_{self.opening}"
+        return f"{self.category}_{self.variant}_{self.seed}_{self.cup}_{Path(self.model).stem if self.model else 'oracle'}_{self.opening}"
 
 
 def interact_one(job: InteractJob) -> tuple[InteractJob, dict]:
     from drake_recon.interact_job import interact
     from drake_recon.objects.source import ObjectSource
 
-    report = interact(ObjectSource(category=job.category, seed=job.seed), Path(job.work) / job.name, seed=job.seed, replay=False,
+    report = interact(ObjectSource(category=job.category, seed=job.seed, variant=job.variant), Path(job.work) / job.name, seed=job.seed, replay=False,
                       quiet=True, cup=job.cup, oracle=job.model is None, opening=OpeningConfig(mode=job.opening),
                       **({"model": Path(job.model)} if job.model else {}))
     return job, report
@@ -112,13 +114,17 @@ def interact_one(job: InteractJob) -> tuple[InteractJob, dict]:
 def bench_robot(split: str, per_category: int, work: Path, out: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
     """The oracle interaction loop over held-out objects, two worker processes; each object twice, with
     the informed opening (the figures) and with the paper's single pull (its opened fraction beside)."""
-    jobs = [InteractJob(c, s, str(work), opening=o) for c in CATEGORIES for s in seeds_of(split, per_category) for o in OPENINGS]
+    seeds = seeds_of(split, per_category)
+    jobs = [InteractJob(c, s, str(work), opening=o) for c in CATEGORIES for s in seeds for o in OPENINGS]
+    jobs += [InteractJob("storage", s, str(work), variant=v) for v in HARD_VARIANTS for s in seeds]
     parts = {o: {c: [] for c in CATEGORIES} for o in OPENINGS}
+    hard = {v: [] for v in HARD_VARIANTS}
     listing = []
     for job, report in run_jobs(jobs, "bench robot"):
         category, seed = job.category, job.seed
-        parts[job.opening][category] += [p for p in report["parts"] if not p.get("skipped")]
-        listing += [{"category": category, "seed": seed, "opening": job.opening, "part": p["part"], "success": p["success"],
+        (hard[job.variant] if job.variant in hard else parts[job.opening][category]).extend(report["parts"])
+        listing += [{"category": category, "variant": job.variant, "seed": seed, "opening": job.opening, "part": p["part"],
+                     "behind": p.get("behind"), "success": p["success"], "restored": p.get("restored"),
                      "result": p.get("reason") or (p["actions"][-1]["result"] if p.get("actions") else ""),
                      "informed": p["actions"][-1].get("informed") if p.get("actions") else None,
                      "opened_fraction": p.get("opened_fraction"), "errors": p.get("errors")} for p in report["parts"]]
@@ -144,13 +150,19 @@ def bench_robot(split: str, per_category: int, work: Path, out: Path) -> tuple[d
     figures["opened_above_0.8_single"] = summary(single)["opened_above_0.8"]
     figures["single"] = summary(single) | {"per_category": {c: summary(ps) for c, ps in parts["single"].items() if ps}}
     figures["per_category"] = {c: summary(ps) for c, ps in parts["informed"].items() if ps}
+    for v, ps in hard.items():
+        figures[f"success_{v}"] = summary(ps)["success_rate"]
+        figures[v] = summary(ps) | {"n_objects": len(seeds), "inner_success": _mean([float(p["success"]) for p in ps if p.get("behind")])}
     figures["parts"] = listing
     paper = {"E_mo_dir": "2.00 (Ditto 9.68)", "E_mo_pos": "1.13 (Ditto 5.21)"}
     target = {"success_rate": ">= 0.95", "E_mo_dir": "<= 0.05", "E_mo_pos": "<= 0.5", "wall_s_per_part": "< 20",
-              "opened_fraction_informed": ">= 0.9", "opened_above_0.8": ">= 0.9"}
+              "opened_fraction_informed": ">= 0.9", "opened_above_0.8": ">= 0.9", "success_sliding": ">= 0.8", "success_nested": ">= 0.8"}
     rows = [(k, f"{figures[k]:.4f}", paper.get(k, "-"), target.get(k, "")) for k in
             ("success_rate", "E_mo_dir", "E_mo_pos", "E_mo_dir_median", "E_mo_pos_median", "angle_deg", "opened_fraction_informed",
-             "opened_above_0.8", "opened_fraction_single", "opened_above_0.8_single", "type_correct", "restored", "wall_s_per_part")]
+             "opened_above_0.8", "opened_fraction_single", "opened_above_0.8_single", "type_correct", "restored", "wall_s_per_part",
+             "success_sliding", "success_nested")]
+    rows += [(f"{v}: opened / restored / inner part success", f"{figures[v]['opened_fraction']:.2f} / {figures[v]['restored']:.2f} / "
+              f"{figures[v]['inner_success']:.2f}", "-", f"storage, {len(seeds)} seeds") for v in HARD_VARIANTS]
     rows.append(("single pull: success / E_mo_dir / E_mo_pos / restored / s per part",
                  " / ".join(f"{figures['single'][k]:.4f}" for k in ("success_rate", "E_mo_dir", "E_mo_pos", "restored", "wall_s_per_part")),
                  "-", "the paper's pull"))

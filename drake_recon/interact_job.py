@@ -23,6 +23,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from drake_recon.config import DOOR_CAP_DEG, MODELS_DIR, PAPER
+from drake_recon.errors import InputError
 from drake_recon.pictures import interactability_picture
 from drake_recon.objects.ground_truth import GroundTruth, PartTruth
 from drake_recon.objects.source import ObjectSource
@@ -36,7 +37,7 @@ from perception.scanning import Scan, Scanner
 from perception.systems import InteractionSystem, point_cloud
 from planning.executive import Executive, PullConfig
 from drake_recon.metrics import axis_errors
-from planning.motion_fit import FittedMotion, fit_motion
+from planning.motion_fit import FittedMotion, disturbed, fit_motion
 from planning.opening import OpeningConfig, opening_path
 from planning.scene import PlanningScene
 
@@ -45,6 +46,9 @@ DEFAULT_MODEL = MODELS_DIR / "interaction.pt"
 MIN_OPENED = 0.1  # evaluation: share of the joint range a successful pull opens at least
 ORACLE_MARGIN = 0.03  # m; every scan point this close to the oracle's point must be sealable too
 MIN_TRAVEL = 0.05  # m; the robot retries elsewhere when its cup moved less than this
+INNER_SCAN_POINTS = 24000  # the scan for a part behind another: at 8,192 a drawer deep in its compartment had no
+# sealable patch (under 4 points within the cup's radius), at 24,000 it had hundreds
+SLIDING_COS = 0.5  # a prismatic part whose axis is this far from its face normal slides along its face
 TRIM_START, TRIM_END = 3, 5  # ticks of the recorded pull left out of the fit
 
 
@@ -59,21 +63,41 @@ class LoopConfig:
 @dc.dataclass
 class Action:
     point: np.ndarray
-    direction: np.ndarray
+    direction: np.ndarray  # the pull
     score: float
+    normal: np.ndarray | None = None  # the face's outward normal where the pull runs along the face (a sliding door)
+
+    @property
+    def approach(self) -> np.ndarray:
+        """The cup comes in against this (and its axis stays against it for a pull along the face)."""
+        return self.direction if self.normal is None else self.normal
+
+    @property
+    def cup_axis(self) -> np.ndarray | None:
+        return None if self.normal is None else -self.normal
 
 
 def oracle_actions(scan: Scan, gt: GroundTruth, part_index: int, rng: np.random.Generator, n_dirs: int = 10) -> list[Action]:
     """Candidate pulls on one part, best first, from ground truth (the oracle's only use of it)."""
     j = gt.parts[part_index].joint
-    on = (scan.part_ids == part_index) & ~scan.interior
+    # A part behind another is all interior (no camera sees it at rest); of any other, only its outside.
+    on = (scan.part_ids == part_index) & (~scan.interior if not gt.parts[part_index].behind else True)
     ok = sealable(scan.points, scan.normals, scan.part_ids) & on
     # The oracle wants the safest seal, not any seal: the whole cup rim on sealable surface. Without
     # this margin it chose points by free edges: a fridge door gave no seal, a storage door's short
     # pull fitted 90 degrees off (bench robot E_mo_dir 4.5, with the margin 0.002).
-    ok &= np.array([ok[nb].all() for nb in cKDTree(scan.points).query_ball_point(scan.points, ORACLE_MARGIN)])
+    rim = ok & np.array([ok[nb].all() for nb in cKDTree(scan.points).query_ball_point(scan.points, ORACLE_MARGIN)])
+    ok = rim if rim.any() else ok  # a small face seen at a slant (a drawer behind a door) may have no full rim
     if not ok.any():
         return []
+    axis = np.asarray(j.direction_world, float)
+    normal = scan.normals[ok].mean(0)
+    if j.type == "prismatic" and abs(np.dot(axis, normal / np.linalg.norm(normal))) < SLIDING_COS:
+        # A door that slides along its face: the rule's pulls off the face all score below zero.
+        # Pull along the joint, the cup against the face; the middle of the face seals safest.
+        pts, nrm = scan.points[ok], scan.normals[ok]
+        order = np.argsort(np.linalg.norm(pts - pts.mean(0), axis=1))
+        return [Action(pts[i].astype(float), axis, 1.0, nrm[i].astype(float)) for i in order]
     dirs, s = rule_labels(scan.points[on], scan.normals[on], np.zeros(on.sum(), int), {0: (j.type, j.origin_world, j.direction_world)},
                           ok[on], rng, n_dirs)
     pts = scan.points[on]
@@ -190,16 +214,17 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     ``while_open`` runs with the part left open and the cup let go (the reconstruction scans the
     opened state there) and returns the scan it took, or None; the robot then comes back to where
     it let go, localises against that scan (if any), seals again and pushes the part back."""
-    entry = {"point": action.point.tolist(), "direction": action.direction.tolist(), "score": action.score}
+    entry = {"point": action.point.tolist(), "direction": action.direction.tolist(), "score": action.score,
+             **({} if action.normal is None else {"normal": action.normal.tolist()})}
     o = Outcome(entry)
     ta = time.perf_counter()
     path_check = [action.point + action.direction * length for length in exe.config.check_lengths]
-    why = exe.reach_action(action.point, action.direction, path_check, c0)
+    why = exe.reach_action(action.point, action.approach, path_check, c0)
     if why is not None:
         entry["result"] = f"unreachable: {why}"
         say(f"  {label}: {entry['result']}")
         return o
-    body = exe.approach_and_seal(action.point, action.direction)
+    body = exe.approach_and_seal(action.point, action.approach)
     o.timing["approach_s"] = time.perf_counter() - ta
     if body is None:
         entry["result"] = "no seal: the cup found no surface within 1 cm"
@@ -209,7 +234,7 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     entry["attached_to"] = body
     tp = time.perf_counter()
     informed = exe.opening.mode == "informed"
-    rec = exe.pull(action.direction, exe.opening.first_pull_m if informed else np.inf)
+    rec = exe.pull(action.direction, exe.opening.first_pull_m if informed else np.inf, action.cup_axis)
     o.timing["pull_s"] = time.perf_counter() - tp
     o.q_open = world.joint_positions(exe.context)
     # The robot judges the pull by its own cup path, never by the simulator's joint.
@@ -227,7 +252,7 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     if informed:
         o.q_first_pull = o.q_open
         ti = time.perf_counter()
-        entry["informed"] = _open_further(exe, world, o.fit, rec)
+        entry["informed"] = _open_further(exe, world, o.fit, rec, action.cup_axis)
         o.timing["informed_s"] = time.perf_counter() - ti
         o.q_open = world.joint_positions(exe.context)
         o.fit = fit_motion(np.asarray(rec.cup_path[TRIM_START:]), exe.scale_norm)  # the longer path fits better
@@ -258,9 +283,9 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     return o
 
 
-def _open_further(exe: Executive, world: World, fit: FittedMotion, rec) -> str:
+def _open_further(exe: Executive, world: World, fit: FittedMotion, rec, cup_axis: np.ndarray | None) -> str:
     """The informed opening after the first pull: seal again where the cup was torn off, then follow
-    the fitted motion; why it ended."""
+    the fitted motion (the cup axis held at ``cup_axis`` if given); why it ended."""
     end = np.asarray(rec.cup_path[-1])
     if not world.suction.is_attached(exe.context):
         exe.approach_and_seal(end + 0.005 * exe.cup()[1], -exe.cup()[1])
@@ -269,15 +294,13 @@ def _open_further(exe: Executive, world: World, fit: FittedMotion, rec) -> str:
         exe.record(rec)
     while True:  # chunk by chunk, each planned on the fit of the whole path so far
         points, tangents, last = opening_path(fit, exe.cup()[0], exe.opening)
-        if not len(points):
-            return "opened fully"
-        why = exe.open_along(points, tangents, rec)
+        why = exe.open_along(points, tangents, rec, cup_axis) if len(points) else "opened fully"
         if "lost" in why:
             del rec.cup_path[-TRIM_END:], rec.body_path[-TRIM_END:]
-        if why:
             return why
-        if last:
-            return "opened fully"
+        if why or last:
+            exe.hold_still(exe.opening.hold_s, cup_axis)  # the part comes to rest before the cup lets go
+            return why or "opened fully"
         fit = fit_motion(np.asarray(rec.cup_path[TRIM_START:]), exe.scale_norm)
 
 
@@ -305,37 +328,61 @@ def _fitted_part(gt: GroundTruth, part: PartTruth, actions: list[dict], o: Outco
 
 
 def _oracle_parts(exe: Executive, world: World, gt: GroundTruth, c0: Scan, rng, say) -> list[dict]:
+    """Every movable part in turn; a part behind another (a drawer behind a door) while the outer one
+    stands open: open the outer part, let go, scan the opened state, open, fit and close the inner
+    part, come back, close the outer one (the reverse order)."""
     results = []
     for k, part in enumerate(gt.parts):
-        if part.joint is None:
+        if part.joint is None or part.behind:
             continue
-        if part.behind:
-            results.append({"part": part.name, "kind": part.kind, "success": False, "skipped": True,
-                            "reason": f"behind {part.behind}: nested parts need the informed opening (issue 8)"})
-            say(f"{part.name}: skipped (behind {part.behind})")
-            continue
-        say(f"{part.name} ({part.kind}, {part.joint.type})")
-        t0 = time.perf_counter()
-        candidates = oracle_actions(c0, gt, k, rng)
-        attempts = []
-        result = None
-        for attempt in range(MAX_ATTEMPTS):
-            if not candidates:
-                break
-            o = execute(exe, world, candidates[0], c0, say, f"attempt {attempt + 1}")
-            attempts.append(o.entry)
-            if o.fit is not None:
-                result = _fitted_part(gt, part, attempts, o, t0)
-                break
-            candidates = _drop_near(candidates, candidates[0])
-        if result is None:
-            opened = opened_share(part, world.joint_positions(exe.context))
-            result = {"part": part.name, "kind": part.kind, "success": False, "actions": attempts,
-                      "opened_fraction": opened, "opened_fraction_first_pull": opened,
-                      "reason": attempts[-1]["result"] if attempts else "no candidate action",
-                      "timing": {"total_s": time.perf_counter() - t0}}
-        results.append(result)
+        inner = [i for i, p in enumerate(gt.parts) if p.behind == part.name]
+        hook = None
+        if inner:
+            def hook(o: Outcome, inner=inner, outer=part) -> Scan | None:
+                # The planner models the outer part as far open as the robot measured it opened.
+                exe.believed_parts[outer.name] = outer.joint.lower + o.fit.range
+                try:
+                    scan = exe.rescan_object(c0, lambda p: disturbed(o.fit, np.asarray(o.entry["point"]), p), INNER_SCAN_POINTS)
+                except InputError as e:
+                    exe.believed_parts.pop(outer.name)
+                    results.extend(_unreached(gt, i, f"no scan with {outer.name} open: {e}") for i in inner)
+                    return None
+                for i in inner:
+                    results.append(_oracle_part(exe, world, gt, scan, i, rng, say))
+                # Back to the plain belief for the way back and the push (the way every restore is
+                # planned): with the door modelled open, IK found no pre-contact pose beside it.
+                exe.believed_parts.pop(outer.name)
+                return scan
+        results.append(_oracle_part(exe, world, gt, c0, k, rng, say, hook))
     return results
+
+
+def _oracle_part(exe: Executive, world: World, gt: GroundTruth, scan: Scan, k: int, rng, say,
+                 while_open: Callable[[Outcome], Scan | None] | None = None) -> dict:
+    """Up to MAX_ATTEMPTS of the oracle's best actions on part ``k``, from ``scan``, until one fits."""
+    part = gt.parts[k]
+    say(f"{part.name} ({part.kind}, {part.joint.type}" + (f", behind {part.behind})" if part.behind else ")"))
+    t0 = time.perf_counter()
+    candidates = oracle_actions(scan, gt, k, rng)
+    attempts = []
+    for attempt in range(MAX_ATTEMPTS):
+        if not candidates:
+            break
+        o = execute(exe, world, candidates[0], scan, say, f"attempt {attempt + 1}", while_open)
+        attempts.append(o.entry)
+        if o.fit is not None:
+            return _fitted_part(gt, part, attempts, o, t0) | ({"behind": part.behind} if part.behind else {})
+        candidates = _drop_near(candidates, candidates[0])
+    opened = opened_share(part, world.joint_positions(exe.context))
+    return {"part": part.name, "kind": part.kind, "success": False, "actions": attempts, "opened_fraction": opened,
+            "opened_fraction_first_pull": opened, "reason": attempts[-1]["result"] if attempts else "no candidate action",
+            "timing": {"total_s": time.perf_counter() - t0}, **({"behind": part.behind} if part.behind else {})}
+
+
+def _unreached(gt: GroundTruth, k: int, reason: str) -> dict:
+    part = gt.parts[k]
+    return {"part": part.name, "kind": part.kind, "success": False, "actions": [], "opened_fraction": 0.0,
+            "opened_fraction_first_pull": 0.0, "reason": reason, "behind": part.behind}
 
 
 def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS: np.ndarray, system: InteractionSystem,

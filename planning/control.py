@@ -29,6 +29,7 @@ class RobotCommand:
     k_across: float = 50.0  # N/m
     d_task: float = 40.0  # N s/m
     f_max: float = 60.0  # N
+    cup_axis: np.ndarray | None = None  # where the cup axis points; None: against the pull (-pull_dir)
     k_rot: float = 8.0  # N m/rad: keeps the cup axis against the pull, so the cup turns with a door
     d_rot: float = 0.8  # N m s/rad
 
@@ -83,9 +84,11 @@ class FetchController(LeafSystem):
                 F *= cmd.f_max / norm
             # No null-space posture term: a kinematic null-space projection is not dynamically
             # consistent, and its leak pressed the cup across the part's path (up to 40 N, measured).
-            # Orientation: the cup axis (gripper +x) follows -pull_dir. A point cup transmits no
+            # Orientation: the cup axis (gripper +x) follows -pull_dir, or cup_axis (a door that slides
+            # along its face is pulled across the cup's axis). A point cup transmits no
             # torque, but the gripper behind it must not lean on a part that turns under it.
-            torque = cmd.k_rot * np.cross(X.rotation().matrix()[:, 0], -d) - cmd.d_rot * (Jw @ v)
+            axis = -d if cmd.cup_axis is None else cmd.cup_axis / np.linalg.norm(cmd.cup_axis)
+            torque = cmd.k_rot * np.cross(X.rotation().matrix()[:, 0], axis) - cmd.d_rot * (Jw @ v)
             tau[self.arm] += Jv[:, self.arm].T @ F + Jw[:, self.arm].T @ torque
         u = np.clip(tau[self.act_dof], -self.effort, self.effort)
         output.SetFromVector(u)

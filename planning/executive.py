@@ -122,6 +122,8 @@ class Executive:
             T = self.belief_to_true()
             task["cup_target"] = T[:3, :3] @ task["cup_target"] + T[:3, 3]
             task["pull_dir"] = T[:3, :3] @ task["pull_dir"]
+            if task.get("cup_axis") is not None:
+                task["cup_axis"] = T[:3, :3] @ task["cup_axis"]
         self.command_port.FixValue(self.context, RobotCommand(q_ref, np.asarray(v_ref, float), **task))
 
     def _step(self) -> None:
@@ -181,12 +183,13 @@ class Executive:
             self._step()
 
     # --- approach -------------------------------------------------------------------------
-    def place_and_reach(self, point: np.ndarray, pull_dir: np.ndarray, path_check: np.ndarray) -> np.ndarray | None:
-        """A robot q with the cup ``approach_offset`` off ``point``, axis along -pull_dir, from a base
-        pose from which the intended pull (``path_check`` points) is reachable too; None if no pose works."""
+    def place_and_reach(self, point: np.ndarray, approach: np.ndarray, path_check: np.ndarray) -> np.ndarray | None:
+        """A robot q with the cup ``approach_offset`` off ``point`` along ``approach`` (the face's outward
+        normal; the cup axis is its inverse), standing in front of it, from a base pose from which the
+        intended pull (``path_check`` points) is reachable too; None if no pose works."""
         c = self.config
         self.scene.sync(self.believed_parts, self.q())
-        d = np.asarray(pull_dir, float)
+        d = np.asarray(approach, float)
         dh = np.array([d[0], d[1], 0.0])
         dh = dh / np.linalg.norm(dh) if np.linalg.norm(dh) > 0.2 else self._toward_robot(point)
         side = np.array([-dh[1], dh[0], 0.0])
@@ -211,15 +214,15 @@ class Executive:
                     return q_pre
         return None
 
-    def reach_action(self, point: np.ndarray, pull_dir: np.ndarray, path_check, c0: Scan | None) -> str | None:
+    def reach_action(self, point: np.ndarray, approach: np.ndarray, path_check, c0: Scan | None) -> str | None:
         """Drive to a base pose for the action, localise against C0 there, and bring the cup to
         its pre-contact pose from where the base truly is; returns why it could not, or None."""
-        q_pre = self.place_and_reach(point, pull_dir, path_check)
+        q_pre = self.place_and_reach(point, approach, path_check)
         if q_pre is None:
             return "no base pose reaches the approach and the pull"
-        return self.reach_from(q_pre, point, pull_dir, c0)
+        return self.reach_from(q_pre, point, approach, c0)
 
-    def reach_from(self, q_pre: np.ndarray, point: np.ndarray, pull_dir: np.ndarray, c_ref: Scan | None,
+    def reach_from(self, q_pre: np.ndarray, point: np.ndarray, approach: np.ndarray, c_ref: Scan | None,
                    fold: bool = True) -> str | None:
         """Drive to ``q_pre``'s base pose (with the arm folded, or as it is in ``q_pre``), localise
         against ``c_ref`` there, and bring the cup to its pre-contact pose for ``point`` from where
@@ -234,11 +237,15 @@ class Executive:
             self.look_at(point)
             self.settle(0.4)
             self.localise(c_ref)
-        d = np.asarray(pull_dir, float)
+        d = np.asarray(approach, float)
         pre = point + self.config.approach_offset * d
         seed = self.q()
         seed[arm] = q_pre[arm]  # the planned arm posture, from where the base truly is
-        q_fixed = self.scene.solve_ik(pre, -d, seed, fix_base=True, q_nominal=seed)
+        # Where the base stands a few centimetres off the plan, the pose may lie just out of reach at
+        # the planner's 4 degrees; a flat face still seals with the cup 10 degrees off its normal.
+        q_fixed = None
+        for tol in (4.0, 10.0):
+            q_fixed = q_fixed if q_fixed is not None else self.scene.solve_ik(pre, -d, seed, fix_base=True, q_nominal=seed, angle_tol_deg=tol)
         if q_fixed is None:
             return "from where the base truly stands the arm cannot reach the pre-contact pose"
         # Come in along the approach axis from farther out, so the arm does not sweep over the part.
@@ -256,11 +263,12 @@ class Executive:
         v = b - np.array([point[0], point[1], 0.0])
         return v / np.linalg.norm(v)
 
-    def approach_and_seal(self, point: np.ndarray, pull_dir: np.ndarray) -> str | None:
+    def approach_and_seal(self, point: np.ndarray, approach: np.ndarray) -> str | None:
         """Straight approach from the pre-contact pose and the paper's extra press of PAPER.press_depth
-        past the surface; then the cup seals if it touches a surface. Returns the attached body or None."""
+        past the surface, along -``approach``; then the cup seals if it touches a surface. Returns the
+        attached body or None."""
         c = self.config
-        d = np.asarray(pull_dir, float)
+        d = np.asarray(approach, float)
         start, _ = self.cup()
         query_port = self.world.diagram.GetOutputPort("query_object")
         # The press, then (when the cup felt nothing) up to c.search_depth further: the scanned point
@@ -363,7 +371,7 @@ class Executive:
             q[[self.scene.idx[j] for j in ARM_JOINTS]] = TUCKED_ARM
         return q
 
-    def return_to(self, q_back: np.ndarray, point: np.ndarray, pull_dir: np.ndarray, c_ref: Scan | None) -> str | None:
+    def return_to(self, q_back: np.ndarray, point: np.ndarray, approach: np.ndarray, c_ref: Scan | None) -> str | None:
         """Come back to ``q_back`` (where the cup let go of an opened part) the way ``rescan_object``
         left it, in reverse: out in front, BACK_OFF behind the part with the arm folded, unfold there,
         and drive straight in with the arm as it was, so that the arm never sweeps through the open
@@ -371,7 +379,7 @@ class Executive:
         for q in self.retreat[::-1]:
             if not self.move_to(q):
                 return "no way back behind the part"
-        return self.reach_from(q_back, point, pull_dir, c_ref, fold=False)
+        return self.reach_from(q_back, point, approach, c_ref, fold=False)
 
     def scan_object(self, n_points: int | None = None, look: bool = True) -> Scan:
         """The paper's three-view scan with the head camera: from where the robot stands, then
@@ -404,8 +412,9 @@ class Executive:
         self.q_ref[self.base] += correction
         return correction
 
-    def pull(self, pull_dir: np.ndarray, max_travel: float = np.inf) -> PullRecord:
-        """The compliant pull with the paper's stop rule; it also ends once the cup travelled ``max_travel``."""
+    def pull(self, pull_dir: np.ndarray, max_travel: float = np.inf, cup_axis: np.ndarray | None = None) -> PullRecord:
+        """The compliant pull with the paper's stop rule; it also ends once the cup travelled ``max_travel``.
+        ``cup_axis`` holds the cup's axis fixed (a sliding door); by default it turns against the pull."""
         c = self.config
         d = np.asarray(pull_dir, float) / np.linalg.norm(pull_dir)
         rec = PullRecord()
@@ -430,7 +439,7 @@ class Executive:
             off = p - ref
             ref = ref + 0.2 * (off - np.dot(off, d) * d)
             ref = ref - max(np.dot(ref - p, d) - c.lead, 0.0) * d
-            self._send(self.q_ref, np.zeros(self.n), cup_target=ref, pull_dir=d, k_along=c.k_along,
+            self._send(self.q_ref, np.zeros(self.n), cup_target=ref, pull_dir=d, cup_axis=cup_axis, k_along=c.k_along,
                        k_across=c.k_across, f_max=c.f_max)
             self._step()
             rec.reason = self._force_stop(rec, recent)
@@ -463,12 +472,13 @@ class Executive:
             path = np.vstack([path, path[-1] + overshoot * end_dir / np.linalg.norm(end_dir)])
             body = np.vstack([body, body[-1]])
         s = _arc_length(path)
+        axis = self.cup()[1]
         t0 = self.now()
         while True:
             along = min((self.now() - t0) * c.restore_speed, s[-1])
             q_ref = self.q_ref.copy()
             q_ref[self.body] = _along(s, body, along)
-            self._send(q_ref, np.zeros(self.n), cup_target=_along(s, path, along), pull_dir=np.array([1.0, 0, 0]),
+            self._send(q_ref, np.zeros(self.n), cup_target=_along(s, path, along), pull_dir=np.array([1.0, 0, 0]), cup_axis=axis,
                        k_along=700.0, k_across=700.0, f_max=35.0)
             self._step()
             if (self.now() - t0) * c.restore_speed > s[-1] + 0.05:
@@ -499,9 +509,10 @@ class Executive:
         return ""
 
     # --- informed opening (issue 8) ---------------------------------------------------------
-    def plan_opening(self, points: np.ndarray, tangents: np.ndarray) -> list[np.ndarray]:
+    def plan_opening(self, points: np.ndarray, tangents: np.ndarray, cup_axis: np.ndarray | None = None) -> list[np.ndarray]:
         """Whole-body IK along the opening's cup waypoints, each warm-started from the last, the base
-        free to drive a little per step: the reachable prefix of the path, as robot q's."""
+        free to drive a little per step, the cup axis against the tangent (or ``cup_axis``): the
+        reachable prefix of the path, as robot q's."""
         c = self.opening
         arm = [self.scene.idx[j] for j in ARM_JOINTS]
         q_prev, plan = self.q(), []
@@ -511,23 +522,39 @@ class Executive:
             box = ((x - c.base_step, x + c.base_step), (y - c.base_step, y + c.base_step), (th - c.base_yaw_step, th + c.base_yaw_step))
             nominal = q_prev.copy()
             nominal[arm] = posture
-            q = self.scene.solve_ik(p, -t, q_prev, base_box=box, angle_tol_deg=5.0, min_distance=0.0, q_nominal=nominal)
+            q = self.scene.solve_ik(p, -t if cup_axis is None else cup_axis, q_prev, base_box=box, angle_tol_deg=5.0,
+                                    min_distance=0.0, q_nominal=nominal)
             if q is None or np.max(np.abs(q[arm] - q_prev[arm])) > 0.6:
                 break
             plan.append(q)
             q_prev = q
         return plan
 
-    def open_along(self, points: np.ndarray, tangents: np.ndarray, rec: PullRecord) -> str:
+    def open_along(self, points: np.ndarray, tangents: np.ndarray, rec: PullRecord, cup_axis: np.ndarray | None = None) -> str:
         """Open the held part further along the planned waypoints: the cup tracks them compliantly a
         little ahead of its own progress while the base and torso follow the whole-body plan at that
         progress; appends to ``rec`` and returns why it stopped ("" at the end of the waypoints)."""
-        c = self.opening
-        plan = self.plan_opening(points, tangents)
+        plan = self.plan_opening(points, tangents, cup_axis)
         if not plan:
             return "no whole-body pose follows the fitted motion further"
-        path = np.vstack([self.cup()[0], points[:len(plan)]])
-        dirs = np.vstack([tangents[:1], tangents[:len(plan)]])
+        why = self._track(points[:len(plan)], tangents[:len(plan)], plan, rec, cup_axis)
+        if not why and len(plan) < len(points):
+            return "the robot can follow the fitted motion no further"
+        return why
+
+    def hold_still(self, duration: float, cup_axis: np.ndarray | None = None) -> None:
+        """Hold the cup where it is (the part it holds comes to rest)."""
+        p, axis = self.cup()
+        t0 = self.now()
+        while self.now() - t0 < duration:
+            self._send(self.q_ref, np.zeros(self.n), cup_target=p, pull_dir=-axis, cup_axis=cup_axis, k_along=self.config.k_along,
+                       k_across=self.config.k_along, f_max=self.config.f_max, k_rot=self.opening.k_rot)
+            self._step()
+
+    def _track(self, points: np.ndarray, tangents: np.ndarray, plan: list, rec: PullRecord, cup_axis: np.ndarray | None) -> str:
+        c = self.opening
+        path = np.vstack([self.cup()[0], points])
+        dirs = np.vstack([tangents[:1], tangents])
         body = np.vstack([self.q()[self.body], np.asarray(plan)[:, self.body]])
         s = _arc_length(path)
         progress = ref_s = best = 0.0
@@ -547,7 +574,8 @@ class Executive:
             q_ref = self.q_ref.copy()
             q_ref[self.body] = _along(s, body, progress)
             self._send(q_ref, np.zeros(self.n), cup_target=_along(s, path, ref_s), pull_dir=d / np.linalg.norm(d),
-                       k_along=self.config.k_along, k_across=self.config.k_across, f_max=self.config.f_max, k_rot=c.k_rot)
+                       cup_axis=cup_axis, k_along=self.config.k_along, k_across=self.config.k_across, f_max=self.config.f_max,
+                       k_rot=c.k_rot)
             self._step()
             self.q_ref = q_ref
             why = self._force_stop(rec, recent)
@@ -558,7 +586,7 @@ class Executive:
             elif self.now() - t_best > c.stall_s:
                 return f"the part stopped moving {progress:.2f} m along the planned opening"
             if progress >= s[-1] - 0.01:
-                return "" if len(plan) == len(points) else "the robot can follow the fitted motion no further"
+                return ""
             if self.now() - t0 > c.time_limit:
                 return "time limit of the informed opening"
 
@@ -568,7 +596,8 @@ class Executive:
         t0 = self.now()
         while self.now() - t0 < 1.5:
             target = p - axis * min((self.now() - t0) * 0.1, 0.1)
-            self._send(self.q_ref, np.zeros(self.n), cup_target=target, pull_dir=np.array([1.0, 0, 0]), k_along=600.0, k_across=600.0)
+            self._send(self.q_ref, np.zeros(self.n), cup_target=target, pull_dir=np.array([1.0, 0, 0]), cup_axis=axis,
+                       k_along=600.0, k_across=600.0)
             self._step()
         self.q_ref = self.q()
         self.settle(0.2)

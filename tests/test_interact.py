@@ -32,6 +32,26 @@ def test_the_informed_opening_follows_a_fridge_door_to_its_limit_and_closes_it_a
     assert part["errors"]["angle_deg"] < 1.0 and "informed" in part["actions"][-1]
 
 
+def test_a_sliding_door_is_pulled_along_its_face_with_the_cup_against_it(tmp_path):
+    report = interact(ObjectSource(category="storage", seed=0, variant="sliding"), tmp_path, replay=False, quiet=True, oracle=True)
+    part = report["parts"][0]
+    assert part["kind"] == "sliding_door" and part["success"] and part["restored"] and part["type_correct"]
+    action = part["actions"][-1]
+    assert abs(np.dot(action["normal"], action["direction"])) < 0.2  # the pull runs along the face, not off it
+    assert part["opened_fraction"] > 0.8 and part["errors"]["angle_deg"] < 1.0
+
+
+def test_a_drawer_behind_a_door_is_tried_only_from_a_scan_with_the_door_open(tmp_path):
+    report = interact(ObjectSource(category="storage", seed=10, variant="nested"), tmp_path, replay=False, quiet=True, oracle=True)
+    inner = next(p for p in report["parts"] if p.get("behind") == "door_0")
+    door = next(p for p in report["parts"] if p["part"] == "door_0")
+    assert door["success"] and door["opened_fraction"] > 0.5
+    # The drawer shows in no scan at rest: its candidates come from the scan taken while the door stood open
+    # (whether the arm then reaches it varies: README, bench robot's success_nested).
+    assert inner["actions"] and all(a["point"][2] > 0.3 for a in inner["actions"])
+    assert report["parts"].index(inner) < report["parts"].index(door)  # finished before the door was closed
+
+
 def test_a_locked_part_is_reported_and_the_run_goes_on(tmp_path):
     # Lock the door in its SDF: the ground truth still says it opens, the physics says no.
     src = ObjectSource(category="microwave", seed=1)

@@ -69,12 +69,12 @@ def test_the_swept_region_holds_the_open_and_closed_door_and_not_the_far_side():
 
 def test_the_opening_path_continues_the_fitted_arc_and_line_chunk_by_chunk():
     config = OpeningConfig(chunk_deg=30.0, step_deg=3.0, door_cap_deg=120.0, chunk_m=0.12, step_m=0.015, drawer_max_m=0.3)
-    door = FittedMotion("revolute", np.array([0.0, 0.0, 0.5]), np.array([0, 0, 1.0]), 0.3, 0.0, 0.6)
-    cup = np.array([0.6 * np.cos(0.3), 0.6 * np.sin(0.3), 0.9])
+    door = FittedMotion("revolute", np.array([0.0, 0.0, 0.5]), np.array([0, 0, 1.0]), 0.6, 0.0, 0.6)
+    cup = np.array([0.6 * np.cos(0.6), 0.6 * np.sin(0.6), 0.9])
     points, tangents, last = opening_path(door, cup, config)
     assert len(points) == 10 and not last  # 30 degrees in 3 degree steps; 120 is farther
     assert np.allclose(np.hypot(points[:, 0], points[:, 1]), 0.6) and np.allclose(points[:, 2], 0.9)
-    assert np.allclose(np.arctan2(points[-1, 1], points[-1, 0]), 0.3 + np.deg2rad(30))  # onward, in the opening sense
+    assert np.allclose(np.arctan2(points[-1, 1], points[-1, 0]), 0.6 + np.deg2rad(30))  # onward, in the opening sense
     assert np.allclose(np.einsum("ij,ij->i", tangents, points - [0, 0, 0.9]), 0, atol=1e-9)  # along the arc
     assert np.all(np.cross(points - [0, 0, 0.9], tangents)[:, 2] > 0)
     nearly = dc.replace(door, range=np.deg2rad(110))

@@ -14,6 +14,7 @@ from drake_recon.objects.model import ArticulatedObject, Box, Cylinder, Joint, P
 
 CATEGORIES = ("storage", "table", "refrigerator", "microwave", "dishwasher", "oven", "trashcan")
 VARIANTS = ("default", "sliding", "nested")
+INNER_DRAWER_HEIGHT = 0.6  # m; the nested variant's drawer stands on the shelf level nearest this
 TEST_EVERY = 5  # seed % 5 == 0 is a held-out test seed (20 %, as the paper's 8:2 split)
 
 
@@ -118,12 +119,16 @@ def _storage(rng, variant):
         parts.append(b.side_door("door_0", (mid, yo[1]), comp, D / 2, True, rng, next(colors), style, overlay=(-b.GAP, ov, ov, ov), hinge_wall=t))
         parts.append(b.side_door("door_1", (yo[0], mid), comp, D / 2, False, rng, next(colors), style, overlay=(ov, -b.GAP, ov, ov), hinge_wall=t))
     if layout == "nested":
-        # A drawer inside the compartment, set back so the door closes in front of it.
-        z1 = floors[0] + min(0.2, 0.8 * (ceilings[0] - floors[0]))
-        inner = b.drawer("inner_drawer_0", (yo[0] + 0.01, yo[1] - 0.01), (floors[0], z1), D / 2 - 0.05,
+        # A drawer inside the compartment, set back so the door closes in front of it, on the level
+        # nearest the arm's height (on the compartment floor, 10-20 cm up, no base pose reached it:
+        # `drake-recon reach`).
+        level = int(np.argmin([abs(zf - INNER_DRAWER_HEIGHT) if zc - zf > 0.12 else np.inf for zf, zc in zip(floors, ceilings)]))
+        zf, zc = floors[level], ceilings[level]
+        z1 = zf + min(0.2, 0.8 * (zc - zf))
+        inner = b.drawer("inner_drawer_0", (yo[0] + 0.01, yo[1] - 0.01), (zf, z1), D / 2 - 0.05,
                          D - t - 0.09, rng, next(colors), "knob", contents=False)
         inner.behind = "door_0"
-        contents = [c for c in contents if c.center[2] > z1]
+        contents = [c for c in contents if not zf - 0.01 < c.center[2] < zc]
         parts.append(inner)
     return [_body(shell, contents)] + parts
 
