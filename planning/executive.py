@@ -552,6 +552,7 @@ class Executive:
             self._step()
 
     def _track(self, points: np.ndarray, tangents: np.ndarray, plan: list, rec: PullRecord, cup_axis: np.ndarray | None) -> str:
+        """Track planned waypoints (``plan`` holds a whole-body q for each); why it stopped, "" at their end."""
         c = self.opening
         path = np.vstack([self.cup()[0], points])
         dirs = np.vstack([tangents[:1], tangents])
