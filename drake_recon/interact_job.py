@@ -48,6 +48,7 @@ ORACLE_MARGIN = 0.03  # m; every scan point this close to the oracle's point mus
 MIN_TRAVEL = 0.05  # m; the robot retries elsewhere when its cup moved less than this
 INNER_SCAN_POINTS = 24000  # the scan for a part behind another: at 8,192 a drawer deep in its compartment had no
 # sealable patch (under 4 points within the cup's radius), at 24,000 it had hundreds
+FRONT_LAYER = 0.03  # m; a part behind another is pulled on its front, this deep
 SLIDING_COS = 0.5  # a prismatic part whose axis is this far from its face normal slides along its face
 TRIM_START, TRIM_END = 3, 5  # ticks of the recorded pull left out of the fit
 
@@ -80,8 +81,14 @@ class Action:
 def oracle_actions(scan: Scan, gt: GroundTruth, part_index: int, rng: np.random.Generator, n_dirs: int = 10) -> list[Action]:
     """Candidate pulls on one part, best first, from ground truth (the oracle's only use of it)."""
     j = gt.parts[part_index].joint
-    # A part behind another is all interior (no camera sees it at rest); of any other, only its outside.
-    on = (scan.part_ids == part_index) & (~scan.interior if not gt.parts[part_index].behind else True)
+    on = scan.part_ids == part_index
+    if gt.parts[part_index].behind:
+        # All interior (no camera sees it at rest): its front, the layer farthest along its opening, not the
+        # inside of its back wall, which faces the same way (the oracle chose it twice).
+        ahead = scan.points @ np.asarray(j.direction_world, float)
+        on &= ahead > ahead[on].max() - FRONT_LAYER if on.any() else on
+    else:
+        on &= ~scan.interior  # of any other part, only its outside
     ok = sealable(scan.points, scan.normals, scan.part_ids) & on
     # The oracle wants the safest seal, not any seal: the whole cup rim on sealable surface. Without
     # this margin it chose points by free edges: a fridge door gave no seal, a storage door's short
