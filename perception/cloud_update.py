@@ -100,12 +100,14 @@ def without_outliers(cloud: Cloud) -> Cloud:
 
 def part_cloud(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str, origin: np.ndarray,
                direction: np.ndarray, amount: float, voxel: float = VOXEL) -> Cloud:
-    """P0 plus P1 brought into the rest pose, de-duplicated, outliers removed. Of P1, only points that
-    land within NEAR_P0 of P0 are kept: a door's inner face does, while static points mislabelled as
-    moving are carried by the whole motion (a fridge door opened to 111 degrees swung its
-    mislabelled shelves a metre away, E_recon CD 75)."""
+    """P0 plus P1 brought into the rest pose, de-duplicated, outliers removed. Of a revolute part's P1,
+    only points that land within NEAR_P0 of P0 are kept: a door's or lid's inner face does, while
+    static points mislabelled as moving are carried by the whole motion (a fridge door opened to
+    111 degrees swung its mislabelled shelves a metre away, E_recon CD 75). A drawer keeps all of
+    P1: its box, which P0 never saw, lies deep behind its front (the filter cut the default
+    object's drawer to its front, CD 5.5 -> 31)."""
     p0 = c0.subset(labels0 == MOVING)
     moved_back = undo_motion(c1.subset(labels1 == MOVING), joint_type, origin, direction, amount)
-    if len(p0) >= 30 and len(moved_back):
+    if joint_type == "revolute" and len(p0) >= 30 and len(moved_back):
         moved_back = moved_back.subset(cKDTree(p0.points).query(moved_back.points)[0] < NEAR_P0)
     return without_outliers(merge(p0, moved_back, voxel))
