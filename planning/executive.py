@@ -243,9 +243,9 @@ class Executive:
         seed[arm] = q_pre[arm]  # the planned arm posture, from where the base truly is
         # Where the base stands a few centimetres off the plan, the pose may lie just out of reach at
         # the planner's 4 degrees; a flat face still seals with the cup 10 degrees off its normal.
-        q_fixed = None
-        for tol in (4.0, 10.0):
-            q_fixed = q_fixed if q_fixed is not None else self.scene.solve_ik(pre, -d, seed, fix_base=True, q_nominal=seed, angle_tol_deg=tol)
+        q_fixed = self.scene.solve_ik(pre, -d, seed, fix_base=True, q_nominal=seed)
+        if q_fixed is None:
+            q_fixed = self.scene.solve_ik(pre, -d, seed, fix_base=True, q_nominal=seed, angle_tol_deg=10.0)
         if q_fixed is None:
             return "from where the base truly stands the arm cannot reach the pre-contact pose"
         # Come in along the approach axis from farther out, so the arm does not sweep over the part.
@@ -336,13 +336,12 @@ class Executive:
         # The planner's object is closed, but the part just pulled stands open beside the arm: back
         # straight away from it, fold the arm, drive straight out from the object's front to the
         # viewpoint's distance, and only there across (a diagonal drive knocked a wide-open door shut).
-        q_back = self.backed_off(self.q())
-        q_out = self.backed_off(self.q(), fold=True)
+        q_back, q_folded = self.backed_off(self.q()), self.backed_off(self.q(), fold=True)
         front = np.array([eye[0] - target[0], eye[1] - target[1], 0.0])
         front /= np.linalg.norm(front)
-        xy = np.array([*q_out[self.base[:2]], 0.0])
-        q_out[self.base[:2]] += (max(np.dot(eye - xy, front), 0.0) * front)[:2]
-        self.retreat = [q_back, self.backed_off(self.q(), fold=True), q_out]
+        q_out = q_folded.copy()
+        q_out[self.base[:2]] += (max(np.dot(eye - np.array([*q_folded[self.base[:2]], 0.0]), front), 0.0) * front)[:2]
+        self.retreat = [q_back, q_folded, q_out]
         for q in self.retreat:
             self.move_to(q, patience=1.0)
         if not self.drive_to_view(eye, target):
