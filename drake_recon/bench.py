@@ -143,12 +143,12 @@ def bench_robot(split: str, per_category: int, work: Path, out: Path) -> tuple[d
                 "restored": _mean([float(p["restored"]) for p in ok]),
                 "wall_s_per_part": _mean([p["timing"]["total_s"] for p in ps])}
 
-    informed, single = ([p for ps in parts[o].values() for p in ps] for o in OPENINGS)
-    figures = summary(informed)
+    informed_parts, single_parts = ([p for ps in parts[o].values() for p in ps] for o in OPENINGS)
+    figures, single = summary(informed_parts), summary(single_parts)
     figures["oracle"] = True
-    figures["opened_fraction_informed"], figures["opened_fraction_single"] = figures["opened_fraction"], summary(single)["opened_fraction"]
-    figures["opened_above_0.8_single"] = summary(single)["opened_above_0.8"]
-    figures["single"] = summary(single) | {"per_category": {c: summary(ps) for c, ps in parts["single"].items() if ps}}
+    figures["opened_fraction_informed"], figures["opened_fraction_single"] = figures["opened_fraction"], single["opened_fraction"]
+    figures["opened_above_0.8_single"] = single["opened_above_0.8"]
+    figures["single"] = single | {"per_category": {c: summary(ps) for c, ps in parts["single"].items() if ps}}
     figures["per_category"] = {c: summary(ps) for c, ps in parts["informed"].items() if ps}
     for v, ps in hard.items():
         figures[f"success_{v}"] = summary(ps)["success_rate"]

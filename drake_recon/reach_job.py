@@ -48,7 +48,6 @@ def reach(source: ObjectSource, out: Path, points_per_part: int = 2, sweep: bool
     scene = PlanningScene(world)
     q_seed = world.diagram.GetOutputPort("robot_state").Eval(world.diagram.CreateDefaultContext())[: scene.n].copy()
     study = Reachability(scene, config)
-    footprint = scan.points[scan.points[:, 2] < np.quantile(scan.points[:, 2], 0.9)]
 
     if sweep:
         say(f"sweep: action heights along the front of {source.describe()} x base distances in front")
@@ -70,6 +69,7 @@ def reach(source: ObjectSource, out: Path, points_per_part: int = 2, sweep: bool
             raise InputError(f"{source.describe()} has no movable part with a sealable surface: nothing to reach for")
         say(f"{len(actions)} actions on {len({a[0] for a in actions})} parts, from GROUND TRUTH (the rule's best pulls); {source.describe()}")
         maps = _maps(study, actions, q_seed, say, quiet)
+        footprint = scan.points[scan.points[:, 2] < np.quantile(scan.points[:, 2], 0.9)]
         report = _write_maps(actions, maps, footprint, scan.points, out, source.describe())
     report |= {"object": source.describe(), "actions_from": "ground truth (the rule's best pulls on each part)",
                "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(study.config).items()},
@@ -80,8 +80,7 @@ def reach(source: ObjectSource, out: Path, points_per_part: int = 2, sweep: bool
 
 
 def _maps(study: Reachability, actions: list, q_seed: np.ndarray, say, quiet: bool) -> list[ReachMap]:
-    c = study.config
-    n_poses = len(np.arange(c.distance_min, c.distance_max + c.step / 2, c.step)) * len(np.arange(-c.lateral_max, c.lateral_max + c.step / 2, c.step))
+    n_poses = int(np.prod([len(g) for g in study.grid()]))
     maps = []
     with tqdm(total=n_poses * len(actions), desc="reach", unit="pose", file=sys.stderr, disable=quiet) as bar:
         for name, i, a in actions:

@@ -100,12 +100,16 @@ class Reachability:
         tau = -self.plant.CalcGravityGeneralizedForces(self.context) + Jv.T @ (self.config.pull_force * direction)
         return float(np.min(1.0 - np.abs(tau[self.dofs]) / self.effort))
 
+    def grid(self) -> tuple[np.ndarray, np.ndarray]:
+        """The distances behind an action and the lateral offsets of a map's base positions."""
+        c = self.config
+        return (np.arange(c.distance_min, c.distance_max + c.step / 2, c.step),
+                np.arange(-c.lateral_max, c.lateral_max + c.step / 2, c.step))
+
     def map(self, point: np.ndarray, direction: np.ndarray, q_seed: np.ndarray, on_pose=None) -> ReachMap:
         """The grid of base poses behind the action, each checked; ``on_pose`` is called after each (progress)."""
-        c = self.config
         t0 = time.perf_counter()
-        distances = np.arange(c.distance_min, c.distance_max + c.step / 2, c.step)
-        laterals = np.arange(-c.lateral_max, c.lateral_max + c.step / 2, c.step)
+        distances, laterals = self.grid()
         base = np.array([[self.pose(point, direction, dd, ll) for ll in laterals] for dd in distances])
         outcome = np.zeros(base.shape[:2], int)
         margin = np.full(base.shape[:2], np.nan)
