@@ -357,18 +357,14 @@ def completed_test_parts(split: str, per_category: int, work: Path) -> tuple[lis
     from perception.completion_net import CompletionNet
     from perception.segmentation_data import SegmentationDataConfig
     from perception.segmentation_data import build_dataset as build_pairs
-    from perception.train_completion import evaluate, network_input, object_samples
+    from perception.train_completion import evaluate, object_samples
 
     net = CompletionNet.load(MODELS_DIR / "completion.pt")  # fail before the minutes of work
     pairs = build_pairs(work / "pairs", SegmentationDataConfig(split=split, per_category=per_category, workers=WORKERS))
     surfaces = build_surfaces(work / "surfaces", CompletionDataConfig(split=split, per_category=per_category, workers=WORKERS))
     rng = np.random.default_rng(0)
     samples = [s for p, f in zip(pairs, surfaces) for s in object_samples(p, f, rng)]
-    rows = evaluate(net, tqdm(samples, desc="completion", unit="part", file=sys.stderr))
-    completed = []
-    for s in samples:
-        frame, x, m = network_input(s, net.config.n_input, np.random.default_rng(1))
-        completed.append(frame.back(net.complete(x, m)))
+    rows, completed = evaluate(net, tqdm(samples, desc="completion", unit="part", file=sys.stderr))
     return samples, completed, rows
 
 
@@ -419,20 +415,24 @@ def bench_meshing(split: str, per_category: int, work: Path, out: Path) -> tuple
     from drake_recon.metrics import chamfer, emd
     from drake_recon.pictures import mesh_error_picture
     from perception.meshing import DEFAULT_MESHER, MESHERS, mesh_cloud, surface_samples
+    from perception.train_meshing import THIN_REACH, object_parts, thin_kept
 
     samples, completed, _ = completed_test_parts(split, per_category, work)
     rng = np.random.default_rng(0)
+    truths = [s.truth[rng.choice(len(s.truth), 2048, replace=False)] for s in samples]  # one draw per part, every mesher
+    # Thin pieces: the handles' surface, to see which mesher keeps them.
+    handles = [next(p.handle for p in object_parts(s.category, s.seed) if p.name == s.part) for s in samples]
     by_mesher, per_part = {}, {m: [] for m in MESHERS}
     for mesher in MESHERS:
-        for k, (s, c) in enumerate(tqdm(list(zip(samples, completed)), desc=f"meshing ({mesher})", unit="part", file=sys.stderr)):
-            gt = s.truth[rng.choice(len(s.truth), 2048, replace=False)]
+        for k, (s, c, gt, handle) in enumerate(tqdm(list(zip(samples, completed, truths, handles)), desc=f"meshing ({mesher})",
+                                                    unit="part", file=sys.stderr)):
             t0 = time.perf_counter()
             try:
                 mesh = mesh_cloud(c, mesher)
                 mesh_s = time.perf_counter() - t0
                 pts = surface_samples(mesh, 2048, seed=k)
                 row = {"category": s.category, "part": s.part, "E_recon_cd": chamfer(pts, gt) * 1e3, "E_recon_emd": emd(pts, gt) * 1e2,
-                       "mesh_s": mesh_s, "failed": False}
+                       "mesh_s": mesh_s, "failed": False} | ({} if handle is None else {"handle_kept": thin_kept(mesh, handle)})
                 if mesher == DEFAULT_MESHER and not any(r["category"] == s.category for r in per_part[mesher]) and s.motion.any():
                     mesh_error_picture(mesh, s.truth, out / f"meshing_{s.category}.png",
                                        f"{s.category} {s.part} ({mesher}): E_recon CD {row['E_recon_cd']:.3f}")
@@ -442,7 +442,8 @@ def bench_meshing(split: str, per_category: int, work: Path, out: Path) -> tuple
         ok = [r for r in per_part[mesher] if not r["failed"]]
         per_cat = _per_category(ok, ("E_recon_cd", "E_recon_emd", "mesh_s"))
         by_mesher[mesher] = {k: _mean([v[k] for v in per_cat.values()]) for k in ("E_recon_cd", "E_recon_emd")} | \
-            {"mesh_s": _median([r["mesh_s"] for r in per_part[mesher]]), "failed": len(per_part[mesher]) - len(ok), "per_category": per_cat}
+            {"mesh_s": _median([r["mesh_s"] for r in per_part[mesher]]), "failed": len(per_part[mesher]) - len(ok),
+             "handle_kept": _mean([r["handle_kept"] for r in ok if "handle_kept" in r]), "per_category": per_cat}
     best = min(by_mesher, key=lambda m: by_mesher[m]["E_recon_cd"] + 1e3 * by_mesher[m]["failed"])
     figures = {"default_mesher": DEFAULT_MESHER, "best_mesher": best, "E_recon_cd": by_mesher[DEFAULT_MESHER]["E_recon_cd"],
                "E_recon_emd": by_mesher[DEFAULT_MESHER]["E_recon_emd"], "by_mesher": by_mesher,
@@ -450,8 +451,9 @@ def bench_meshing(split: str, per_category: int, work: Path, out: Path) -> tuple
                "input": "the completion network's clouds of ground-truth-segmented partial clouds"}
     rows = [(f"{k} ({DEFAULT_MESHER}, the default)", f"{figures[k]:.3f}", f"{PAPER_COMPLETION[k]:.3f}", f"target <= {COMPLETION_TARGETS[k]}")
             for k in ("E_recon_cd", "E_recon_emd")]
-    rows += [(f"{m}: CD / EMD / s per part / failed", f"{v['E_recon_cd']:.3f} / {v['E_recon_emd']:.3f} / {v['mesh_s']:.2f} / {v['failed']}",
-              "-", "best" if m == best else "") for m, v in by_mesher.items()]
+    rows += [(f"{m}: CD / EMD / s per part / failed / handle kept", f"{v['E_recon_cd']:.3f} / {v['E_recon_emd']:.3f} / "
+              f"{v['mesh_s']:.2f} / {v['failed']} / {v['handle_kept']:.2f}", "-", "best" if m == best else "") for m, v in by_mesher.items()]
+    rows.append((f"handle kept = share of a handle's true surface within {THIN_REACH} of the mesh", "", "", ""))
     return figures, rows
 
 

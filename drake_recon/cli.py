@@ -134,11 +134,15 @@ def cmd_train(args) -> None:
 
         train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", seed=args.seed, **_given(args, "epochs", "batch")),
               quiet=args.quiet)
-    else:
+    elif args.kind == "completion":
         from perception.train_completion import CompletionTrainConfig, train
 
         train(CompletionTrainConfig(data=data, pairs=args.pairs, seed=args.seed, **_given(args, "out", "epochs", "batch")),
               quiet=args.quiet)
+    else:
+        from perception.train_meshing import MeshingTrainConfig, train
+
+        train(MeshingTrainConfig(seed=args.seed, **_given(args, "out", "steps", "batch", "per_category")), quiet=args.quiet)
 
 
 def _given(args, *names: str) -> dict:
@@ -225,7 +229,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_data)
 
     p = sub.add_parser("train", help="train a network on its data; weights, loss log and model card go to models/")
-    p.add_argument("kind", choices=("interaction", "segmentation", "completion"))
+    p.add_argument("kind", choices=("interaction", "segmentation", "completion", "meshing"),
+                   help="meshing: no data on disk, it draws its clouds from the generated objects' true meshes")
     p.add_argument("--data", help="default data/KIND")
     p.add_argument("--out", help="default models/KIND.pt (segmentation ablations: models/segmentation_VARIANT.pt)")
     p.add_argument("--batch", type=int, help="default 8 (interaction, completion), 4 (segmentation)")
@@ -241,6 +246,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the paper's network or one of its two ablations")
     g = p.add_argument_group("completion")
     g.add_argument("--pairs", default="data/segmentation", help="the scan pairs the partial clouds are cut from")
+    g = p.add_argument_group("meshing")
+    g.add_argument("--steps", type=int, help="training steps (default 3000)")
+    g.add_argument("--per-category", type=int, help="training-split objects per category (default 40)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)

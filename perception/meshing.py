@@ -1,21 +1,26 @@
 """Part meshes from completed clouds (the paper's step 8, second half).
 
-Open3D's screened Poisson, ball pivoting and alpha shapes, each selectable; the paper's
-pretrained Neural Dual Contouring has no weights to be had here (an NDC trained on the
-project's meshes is the issue's next step). The measured best is ``DEFAULT_MESHER``
-(`drake-recon bench meshing`). Clouds are in the object's normalised frame.
+Our own trained unsigned Neural Dual Contouring (``perception.meshing_net``; the paper's
+pretrained NDC has no weights to be had here) beside Open3D's screened Poisson, ball
+pivoting and alpha shapes, each selectable. The measured best is ``DEFAULT_MESHER``
+(`drake-recon bench meshing`). Every mesher is blind to the cloud's frame and units.
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 import trimesh
 from scipy.spatial import cKDTree
 
+from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
+from perception.meshing_net import UNDCNet
 
-MESHERS = ("poisson", "ball_pivoting", "alpha_shape")
+MESHERS = ("undc", "poisson", "ball_pivoting", "alpha_shape")
+UNDC_WEIGHTS = MODELS_DIR / "meshing.pt"
 DEFAULT_MESHER = "ball_pivoting"
 NORMAL_KNN = 20
 POISSON_DEPTH = 8  # a 256^3 octree over the part: finer than the completion's point spacing
@@ -34,13 +39,18 @@ def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
     return pcd
 
 
-def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER) -> trimesh.Trimesh:
+def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: Path = UNDC_WEIGHTS) -> trimesh.Trimesh:
     """A triangle mesh through ``points`` (N, 3); an error names what went wrong instead of an empty mesh."""
     if mesher not in MESHERS:
         raise InputError(f"unknown mesher {mesher!r}; use one of {', '.join(MESHERS)}")
     points = np.asarray(points, float)
     if len(points) < 16:
         raise InputError(f"{len(points)} points are too few to mesh")
+    if mesher == "undc":
+        out = UNDCNet.load(undc_weights).mesh(points)
+        if len(out.faces) == 0:
+            raise InputError(f"undc found no surface in {len(points)} points")
+        return out
     pcd = _cloud(points)
     h = _spacing(points)
     if mesher == "poisson":

@@ -45,6 +45,7 @@ class CompletionSample:
     motion: np.ndarray  # (7,) object frame; zeros for the static body
     category: str
     part: str
+    seed: int
 
 
 @dc.dataclass
@@ -71,10 +72,10 @@ def object_samples(pairs_file: Path, surfaces_file: Path, rng: np.random.Generat
         d = {k: z[k] for k in z.files}
     with np.load(surfaces_file) as z:
         surfaces, T, names = z["surfaces"], z["T_NW"], [str(n) for n in z["part_names"]]
-    category = pairs_file.stem.rsplit("_", 1)[0]
+    category, seed = pairs_file.stem.rsplit("_", 1)
     noise = MotionNoise()
     out = [CompletionSample(_to_object_frame(T, static_partial(d).points), surfaces[0], np.zeros(MOTION_DIM, np.float32),
-                            category, names[0])]
+                            category, names[0], int(seed))]
     for j, part in enumerate(d["part"]):
         kind, origin, direction, amount = str(d["joint_type"][j]), d["joint_origin"][j], d["joint_direction"][j], float(d["opened"][j])
         if rng is not None:  # the robot's fit: a slightly wrong axis and range
@@ -85,7 +86,7 @@ def object_samples(pairs_file: Path, surfaces_file: Path, rng: np.random.Generat
         R = T[:3, :3] / np.linalg.norm(T[:3, 0])
         m = np.concatenate([[1.0 if kind == "revolute" else 0.0], _to_object_frame(T, origin), R @ direction])
         out.append(CompletionSample(_to_object_frame(T, partial.points), surfaces[int(part)], m.astype(np.float32), category,
-                                    names[int(part)]))
+                                    names[int(part)], int(seed)))
     return out
 
 
@@ -122,11 +123,12 @@ def loss_of(net: CompletionNet, batch: list[CompletionSample], rng: np.random.Ge
     return sum(losses), [v.item() for v in losses]
 
 
-def evaluate(net: CompletionNet, samples: list[CompletionSample], seed: int = 1, with_emd: bool = True) -> list[dict]:
-    """E_comp per part (object's normalised frame): CD x1e3 and EMD x1e2 on 2,048 points, the CD floor, the time.
-    EMD (an exact matching, 0.6 s a part) can be left out of the per-epoch validation."""
+def evaluate(net: CompletionNet, samples: list[CompletionSample], seed: int = 1,
+             with_emd: bool = True) -> tuple[list[dict], list[np.ndarray]]:
+    """E_comp per part (object's normalised frame): CD x1e3 and EMD x1e2 on 2,048 points, the CD floor, the time;
+    and the completed clouds so scored. EMD (an exact matching, 0.6 s a part) can be left out of the per-epoch validation."""
     rng = np.random.default_rng(seed)
-    rows = []
+    rows, clouds = [], []
     for s in samples:
         t = time.perf_counter()
         frame, x, m = network_input(s, net.config.n_input, rng)
@@ -139,7 +141,8 @@ def evaluate(net: CompletionNet, samples: list[CompletionSample], seed: int = 1,
                      "E_comp_emd": emd(pred, gt) * 1e2 if with_emd else float("nan"), "cd_floor": chamfer(other, gt) * 1e3,
                      "partial_cd": chamfer(s.partial[farthest_point_indices(s.partial, EVAL_POINTS, rng)], gt) * 1e3,
                      "infer_s": infer})
-    return rows
+        clouds.append(completed)
+    return rows, clouds
 
 
 def train(config: CompletionTrainConfig, quiet: bool = False) -> dict:
@@ -181,7 +184,7 @@ def train(config: CompletionTrainConfig, quiet: bool = False) -> dict:
                 bar.set_postfix({"final_cd_l1": f"{stages[-1]:.4f}"})
             fh.flush()
             if val:
-                rows = evaluate(net, val, with_emd=epoch == config.epochs - 1)
+                rows, _ = evaluate(net, val, with_emd=epoch == config.epochs - 1)
                 m = {k: float(np.mean([r[k] for r in rows])) for k in ("E_comp_cd", "E_comp_emd", "cd_floor", "partial_cd")}
                 history.append({"epoch": epoch, **m})
                 say(f"epoch {epoch + 1}: " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))

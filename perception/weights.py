@@ -73,7 +73,7 @@ def training_time(wall_s: float) -> str:
 
 def model_card(name: str, summary: str, facts: dict, net, config, history: list[dict], wall_s: float, log_path: Path) -> dict:
     """The card every trainer writes: what, on which data, by which command, how long, and the last validation."""
-    metrics = {k: v for k, v in (history[-1] if history else {}).items() if k not in ("phase", "epoch")}
+    metrics = {k: v for k, v in (history[-1] if history else {}).items() if k not in ("phase", "epoch", "step")}
     facts = {**facts, "training_time": training_time(wall_s), "parameters": sum(p.numel() for p in net.parameters()),
              "log": shown(log_path)}
     return {"name": name, "summary": summary, "facts": facts, "metrics": metrics,

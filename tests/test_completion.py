@@ -49,7 +49,7 @@ def test_part_frame_round_trip():
 def test_training_steps_reduce_the_loss_on_one_part(storage):
     pairs, surfaces = storage
     partial = _to_object(surfaces, moving_partial(pairs, 1).points)
-    sample = CompletionSample(partial, surfaces["surfaces"][2], np.array([1, 0.7, 0.2, 0.1, 0, 0, 1], np.float32), "storage", "door_0")
+    sample = CompletionSample(partial, surfaces["surfaces"][2], np.array([1, 0.7, 0.2, 0.1, 0, 0, 1], np.float32), "storage", "door_0", 1)
     torch.manual_seed(0)
     net = CompletionNet()
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
