@@ -66,16 +66,22 @@ class Action:
     point: np.ndarray
     direction: np.ndarray  # the pull
     score: float
-    normal: np.ndarray | None = None  # the face's outward normal where the pull runs along the face (a sliding door)
+    normal: np.ndarray | None = None  # the face's normal at the point, from the scan
+
+    @property
+    def sliding(self) -> bool:
+        """A pull along the face (a sliding door)."""
+        return self.normal is not None and abs(float(np.dot(self.direction, self.normal))) < SLIDING_COS
 
     @property
     def approach(self) -> np.ndarray:
-        """The cup comes in against this (and its axis stays against it for a pull along the face)."""
-        return self.direction if self.normal is None else self.normal
+        """The cup comes in against this: the pull, as the paper; the face for a pull along it."""
+        return self.normal if self.sliding else self.direction
 
     @property
     def cup_axis(self) -> np.ndarray | None:
-        return None if self.normal is None else -self.normal
+        """Held through the informed opening along a face (otherwise the cup turns with the path)."""
+        return -self.normal if self.sliding else None
 
 
 def oracle_actions(scan: Scan, gt: GroundTruth, part_index: int, rng: np.random.Generator, n_dirs: int = 10) -> list[Action]:
@@ -111,7 +117,8 @@ def oracle_actions(scan: Scan, gt: GroundTruth, part_index: int, rng: np.random.
     best = np.argmax(s, axis=1)
     score = s[np.arange(len(pts)), best]
     order = np.argsort(-score)
-    return [Action(pts[i].astype(float), dirs[i, best[i]], float(score[i])) for i in order if score[i] > 0]
+    nrm = scan.normals[on]
+    return [Action(pts[i].astype(float), dirs[i, best[i]], float(score[i]), nrm[i].astype(float)) for i in order if score[i] > 0]
 
 
 def _drop_near(actions: list[Action], failed: Action) -> list[Action]:
@@ -241,7 +248,7 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     entry["attached_to"] = body
     tp = time.perf_counter()
     informed = exe.opening.mode == "informed"
-    rec = exe.pull(action.direction, exe.opening.first_pull_m if informed else np.inf, action.cup_axis)
+    rec = exe.pull(action.direction, exe.opening.first_pull_m if informed else np.inf, action.normal)
     o.timing["pull_s"] = time.perf_counter() - tp
     o.q_open = world.joint_positions(exe.context)
     # The robot judges the pull by its own cup path, never by the simulator's joint.
@@ -421,7 +428,7 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS:
         if i is None:
             stop = "no candidate left"
             break
-        action = Action(pts[i], D[i] / np.linalg.norm(D[i]), float(I[i]))
+        action = Action(pts[i], D[i] / np.linalg.norm(D[i]), float(I[i]), nrm[i].astype(float))
         if not actions:
             interactability_picture(_apply(T_NS, pts), I, _apply(T_NS, pts[i]), action.direction, _apply(T_NS, c0.camera_poses[0][:3, 3]),
                                     out / "interactability.png", f"I0 of {gt.category} ({n_hot} points above T_a)")

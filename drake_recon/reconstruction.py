@@ -209,7 +209,7 @@ class Loop:
         i = best_candidate(pts, I, [np.asarray(p) for p in state.failed], self.loop.selection)
         if i is None:
             return None, "no candidate left"
-        action = Action(pts[i], D[i] / np.linalg.norm(D[i]), float(I[i]))
+        action = Action(pts[i], D[i] / np.linalg.norm(D[i]), float(I[i]), nrm[i].astype(float))
         iter_dir = self.out / f"iter_{k}"
         iter_dir.mkdir(exist_ok=True)
         interactability_picture(self.to_norm(pts), I, self.to_norm(pts[i]), action.direction, self.to_norm(self.c0.camera_poses[0][:3, 3]),

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 from pydrake.common.value import AbstractValue
+from pydrake.geometry import CollisionFilterDeclaration, GeometrySet
 from pydrake.math import RigidTransform
 from pydrake.multibody.math import SpatialForce, SpatialVelocity
 from pydrake.multibody.parsing import Parser
@@ -24,6 +25,7 @@ HEAD_JOINTS = ("head_pan_joint", "head_tilt_joint")
 ARM_JOINTS = ("shoulder_pan_joint", "shoulder_lift_joint", "upperarm_roll_joint", "elbow_flex_joint",
               "forearm_roll_joint", "wrist_flex_joint", "wrist_roll_joint")
 CUP_FRAME = "gripper_link"  # its origin is the cup tip, its +x the cup axis
+CUP_COLLISION = "cup_collision"  # the cup's own shape on that link (fetch.sdf)
 CAMERA_FRAME = "head_camera"
 # A posture with the arm folded in front of the torso, clear of the object.
 TUCKED_ARM = (1.32, 1.40, -0.2, 1.72, 0.0, 1.66, 0.0)
@@ -70,6 +72,22 @@ class _Cup:
         self.plant = plant
         self.config = config
         self.cup_body = plant.GetBodyByName(CUP_FRAME, robot)
+        self.scene_graph = None
+
+    def connect(self, scene_graph) -> None:
+        """After the plant is finalised: the cup's own collision shape, which a seal takes out of contact."""
+        self.scene_graph = scene_graph
+        inspector = scene_graph.model_inspector()
+        self.rim = GeometrySet([g for g in self.plant.GetCollisionGeometriesForBody(self.cup_body)
+                                if inspector.GetName(g).endswith(CUP_COLLISION)])
+
+    def _rim_contact(self, context, body, on: bool) -> None:
+        """A sealed cup is a point joint: its rim gives with the face, so it must not push on the part it
+        holds (a rigid rim 6 degrees off a lid dug in as the lid turned, 9 N became 41 N and tore the seal)."""
+        manager = self.scene_graph.collision_filter_manager(self.scene_graph.GetMyMutableContextFromRoot(context))
+        held = GeometrySet(self.plant.GetCollisionGeometriesForBody(body))
+        declaration = CollisionFilterDeclaration()
+        manager.Apply(declaration.AllowBetween(self.rim, held) if on else declaration.ExcludeBetween(self.rim, held))
 
     def tip(self, context) -> tuple[np.ndarray, np.ndarray]:
         X = self.plant.EvalBodyPoseInWorld(self.plant.GetMyContextFromRoot(context), self.cup_body)
@@ -121,6 +139,7 @@ class SuctionCup(_Cup):
         self.plant.SetDistanceConstraintParams(plant_context, self.constraint, DistanceConstraintParams(
             self.cup_body.index(), np.zeros(3), body.index(), p_BQ, rest, self.config.stiffness, self.config.damping))
         self.plant.SetConstraintActiveStatus(plant_context, self.constraint, True)
+        self._rim_contact(context, body, on=False)
         return body.name()
 
     def holding_force(self, context) -> float:
@@ -134,6 +153,9 @@ class SuctionCup(_Cup):
         return float(params.stiffness() * max(np.linalg.norm(p_Q - p_P) - params.distance(), 0.0))
 
     def release(self, context) -> None:
+        if self.is_attached(context):
+            params = self.plant.GetDistanceConstraintParams(self.plant.GetMyContextFromRoot(context), self.constraint)
+            self._rim_contact(context, self.plant.get_body(params.bodyB()), on=True)
         self.plant.SetConstraintActiveStatus(self.plant.GetMyMutableContextFromRoot(context), self.constraint, False)
 
 
@@ -196,6 +218,7 @@ class ForceCup(_Cup, LeafSystem):
         p, _ = self.tip(context)
         p_BQ = self.plant.EvalBodyPoseInWorld(self.plant.GetMyContextFromRoot(context), body).inverse().multiply(p)
         self.GetMyMutableContextFromRoot(context).get_mutable_abstract_state(self._seal).set_value(_Seal(int(body.index()), tuple(p_BQ)))
+        self._rim_contact(context, body, on=False)
         return body.name()
 
     def holding_force(self, context) -> float:
@@ -203,4 +226,7 @@ class ForceCup(_Cup, LeafSystem):
         return 0.0 if spring is None else float(np.linalg.norm(spring[1]))
 
     def release(self, context) -> None:
+        seal = self.GetMyContextFromRoot(context).get_abstract_state(self._seal).get_value()
+        if seal.body >= 0:
+            self._rim_contact(context, self.plant.get_body(BodyIndex(seal.body)), on=True)
         self.GetMyMutableContextFromRoot(context).get_mutable_abstract_state(self._seal).set_value(_Seal())

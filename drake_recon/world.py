@@ -151,6 +151,7 @@ def build_world(scenario: Scenario, meshcat=None) -> World:
         for b in plant.GetBodyIndices(robot):
             geometries.Add(plant.GetCollisionGeometriesForBody(plant.get_body(b)))
         scene_graph.collision_filter_manager().Apply(CollisionFilterDeclaration().ExcludeWithin(geometries))
+        suction.connect(scene_graph)
     scene_graph.AddRenderer(RENDERER, MakeRenderEngineVtk(RenderEngineVtkParams(backend="EGL")))
     camera = builder.AddNamedSystem("scan_camera", _rgbd_sensor(scenario.scan.camera))
     builder.Connect(scene_graph.get_query_output_port(), camera.query_object_input_port())

@@ -30,7 +30,9 @@ class RobotCommand:
     d_task: float = 40.0  # N s/m
     f_max: float = 60.0  # N
     cup_axis: np.ndarray | None = None  # where the cup axis points; None: against the pull (-pull_dir)
-    k_rot: float = 8.0  # N m/rad: keeps the cup axis against the pull, so the cup turns with a door
+    # N m/rad: keeps the cup axis on its target, so the cup turns with a door; at 8 the gripper lagged
+    # 5-12 degrees behind and leaned on the part (a door in the opening, a trash can's lid in the pull).
+    k_rot: float = 25.0
     d_rot: float = 0.8  # N m s/rad
 
 

@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 import open3d as o3d
 from pydrake.systems.analysis import Simulator
+from scipy.spatial.transform import Rotation
 
 from drake_recon.config import PAPER
 from drake_recon.errors import InputError
@@ -163,6 +164,34 @@ class Executive:
             self._step()
         return True
 
+    def drive_to(self, q_goal: np.ndarray, around: np.ndarray, step_deg: float = 20.0) -> bool:
+        """``move_to`` a base pose; when the straight drive collides (the goal lies across the object),
+        around ``around`` (a point on the object) on the circle through the farther end, the shorter
+        way first, facing the object; then in. False when neither way is free."""
+        if self.move_to(q_goal):
+            return True
+        xy = [self.scene.idx[j] for j in BASE_JOINTS[:2]]
+        yaw = self.scene.idx[BASE_JOINTS[2]]
+        c = np.asarray(around, float)[:2]
+        goal = q_goal[xy] - c
+        r = max(np.linalg.norm(self.q()[xy] - c), np.linalg.norm(goal))
+        a1 = np.arctan2(goal[1], goal[0])
+        ccw = (a1 - np.arctan2(*(self.q()[xy] - c)[::-1])) % (2 * np.pi)
+        for way in sorted((1.0, -1.0), key=lambda w: ccw if w > 0 else 2 * np.pi - ccw):
+            a_now = np.arctan2(*(self.q()[xy] - c)[::-1])  # a failed way may have left the robot part-way round
+            sweep = (a1 - a_now) % (2 * np.pi) if way > 0 else -((a_now - a1) % (2 * np.pi))
+            ok = True
+            for a in np.linspace(a_now, a_now + sweep, max(int(np.ceil(abs(np.degrees(sweep)) / step_deg)), 1) + 1)[1:]:
+                q = q_goal.copy()
+                q[xy] = c + r * np.array([np.cos(a), np.sin(a)])
+                q[yaw] = _unwrap_near(a + np.pi, self.q()[yaw])  # facing the object
+                if not self.move_to(q):
+                    ok = False
+                    break
+            if ok and self.move_to(q_goal):
+                return True
+        return False
+
     def look_at(self, target: np.ndarray) -> None:
         """Aim the head camera at a world point: pan, then tilt, from the head links' kinematics."""
         q = self.q_ref.copy()
@@ -183,15 +212,16 @@ class Executive:
             self._step()
 
     # --- approach -------------------------------------------------------------------------
-    def place_and_reach(self, point: np.ndarray, approach: np.ndarray, path_check: np.ndarray) -> np.ndarray | None:
+    def place_and_reach(self, point: np.ndarray, approach: np.ndarray, path_check: np.ndarray,
+                        centre: np.ndarray | None = None) -> np.ndarray | None:
         """A robot q with the cup ``approach_offset`` off ``point`` along ``approach`` (the face's outward
         normal; the cup axis is its inverse), standing in front of it, from a base pose from which the
-        intended pull (``path_check`` points) is reachable too; None if no pose works."""
+        intended pull (``path_check`` points) is reachable too; None if no pose works. ``centre``: the
+        scanned object's centre, for faces that look up or down."""
         c = self.config
         self.scene.sync(self.believed_parts, self.q())
         d = np.asarray(approach, float)
-        dh = np.array([d[0], d[1], 0.0])
-        dh = dh / np.linalg.norm(dh) if np.linalg.norm(dh) > 0.2 else self._toward_robot(point)
+        dh = self._stand_toward(point, d, centre)
         side = np.array([-dh[1], dh[0], 0.0])
         pre = point + c.approach_offset * d
         seed = self.q()
@@ -217,7 +247,7 @@ class Executive:
     def reach_action(self, point: np.ndarray, approach: np.ndarray, path_check, c0: Scan | None) -> str | None:
         """Drive to a base pose for the action, localise against C0 there, and bring the cup to
         its pre-contact pose from where the base truly is; returns why it could not, or None."""
-        q_pre = self.place_and_reach(point, approach, path_check)
+        q_pre = self.place_and_reach(point, approach, path_check, None if c0 is None else c0.points.mean(0))
         if q_pre is None:
             return "no base pose reaches the approach and the pull"
         return self.reach_from(q_pre, point, approach, c0)
@@ -231,7 +261,7 @@ class Executive:
         q_drive = q_pre.copy()
         if fold:
             q_drive[arm] = TUCKED_ARM  # drive with the arm folded, then reach
-        if not self.move_to(q_drive):
+        if not self.drive_to(q_drive, point):
             return "no collision-free drive to the base pose"
         if c_ref is not None:
             self.look_at(point)
@@ -257,7 +287,17 @@ class Executive:
         miss = float(np.linalg.norm(self.cup()[0] - pre))
         return None if miss < 0.02 else f"the cup stopped {100 * miss:.0f} cm short of the pre-contact pose"
 
-    def _toward_robot(self, point) -> np.ndarray:
+    def _stand_toward(self, point: np.ndarray, approach: np.ndarray, centre: np.ndarray | None) -> np.ndarray:
+        """The horizontal direction from ``point`` to where the base stands: out of the face; for a face
+        turned up or down (a lid), out from the object's centre through the point (the best pull point of a
+        lid lies far from its hinge, so the robot stands on the side it swings toward); else toward the robot."""
+        h = np.array([approach[0], approach[1], 0.0])
+        if np.linalg.norm(h) > 0.2:
+            return h / np.linalg.norm(h)
+        if centre is not None:
+            h = np.array([point[0] - centre[0], point[1] - centre[1], 0.0])
+            if np.linalg.norm(h) > 0.03:
+                return h / np.linalg.norm(h)
         q = self.q()
         b = np.array([q[self.scene.idx["base_x_joint"]], q[self.scene.idx["base_y_joint"]], 0.0])
         v = b - np.array([point[0], point[1], 0.0])
@@ -411,11 +451,16 @@ class Executive:
         self.q_ref[self.base] += correction
         return correction
 
-    def pull(self, pull_dir: np.ndarray, max_travel: float = np.inf, cup_axis: np.ndarray | None = None) -> PullRecord:
+    def pull(self, pull_dir: np.ndarray, max_travel: float = np.inf, normal: np.ndarray | None = None) -> PullRecord:
         """The compliant pull with the paper's stop rule; it also ends once the cup travelled ``max_travel``.
-        ``cup_axis`` holds the cup's axis fixed (a sliding door); by default it turns against the pull."""
+        The cup's axis stays against the sealed face (``normal``, from the scan; the pull's own direction
+        without it), turned as the pull's direction turns with the part: a cup left at the pull's angle to
+        the face leans its gripper on a lid that swings up under it (measured: 9 N became 41 N and tore the
+        cup off a trash can's lid when the gripper touched it 10 degrees off the face)."""
         c = self.config
         d = np.asarray(pull_dir, float) / np.linalg.norm(pull_dir)
+        d0 = d.copy()
+        face = -d if normal is None else -np.asarray(normal, float) / np.linalg.norm(normal)  # scan normals face the camera
         rec = PullRecord()
         ref, _ = self.cup()
         last_cloud = self.head_cloud()
@@ -438,6 +483,7 @@ class Executive:
             off = p - ref
             ref = ref + 0.2 * (off - np.dot(off, d) * d)
             ref = ref - max(np.dot(ref - p, d) - c.lead, 0.0) * d
+            cup_axis = Rotation.align_vectors(d[None], d0[None])[0].apply(face)
             self._send(self.q_ref, np.zeros(self.n), cup_target=ref, pull_dir=d, cup_axis=cup_axis, k_along=c.k_along,
                        k_across=c.k_across, f_max=c.f_max)
             self._step()
@@ -547,7 +593,7 @@ class Executive:
         t0 = self.now()
         while self.now() - t0 < duration:
             self._send(self.q_ref, np.zeros(self.n), cup_target=p, pull_dir=-axis, cup_axis=cup_axis, k_along=self.config.k_along,
-                       k_across=self.config.k_along, f_max=self.config.f_max, k_rot=self.opening.k_rot)
+                       k_across=self.config.k_along, f_max=self.config.f_max)
             self._step()
 
     def _track(self, points: np.ndarray, tangents: np.ndarray, plan: list, rec: PullRecord, cup_axis: np.ndarray | None) -> str:
@@ -574,8 +620,7 @@ class Executive:
             q_ref = self.q_ref.copy()
             q_ref[self.body] = _along(s, body, progress)
             self._send(q_ref, np.zeros(self.n), cup_target=_along(s, path, ref_s), pull_dir=d / np.linalg.norm(d),
-                       cup_axis=cup_axis, k_along=self.config.k_along, k_across=self.config.k_across, f_max=self.config.f_max,
-                       k_rot=c.k_rot)
+                       cup_axis=cup_axis, k_along=self.config.k_along, k_across=self.config.k_across, f_max=self.config.f_max)
             self._step()
             self.q_ref = q_ref
             why = self._force_stop(rec, recent)

@@ -35,7 +35,6 @@ class OpeningConfig:
     stall_m: float = 0.01  # progress below this over stall_s counts as none
     time_limit: float = 25.0  # s of simulated tracking
     hold_s: float = 0.8  # s the cup holds still at the end, so the part comes to rest before it is let go
-    k_rot: float = 25.0  # N m/rad: the cup axis held along the path's normal (at 8, the gripper tilted 12 degrees and leaned on a door)
     base_step: float = 0.12  # m the base may move between consecutive waypoints
     base_yaw_step: float = 0.25  # rad, likewise
 
