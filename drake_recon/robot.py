@@ -81,14 +81,6 @@ class _Cup:
         self.rim = GeometrySet([g for g in self.plant.GetCollisionGeometriesForBody(self.cup_body)
                                 if inspector.GetName(g).endswith(CUP_COLLISION)])
 
-    def _rim_contact(self, context, body, on: bool) -> None:
-        """A sealed cup is a point joint: its rim gives with the face, so it must not push on the part it
-        holds (a rigid rim 6 degrees off a lid dug in as the lid turned, 9 N became 41 N and tore the seal)."""
-        manager = self.scene_graph.collision_filter_manager(self.scene_graph.GetMyMutableContextFromRoot(context))
-        held = GeometrySet(self.plant.GetCollisionGeometriesForBody(body))
-        declaration = CollisionFilterDeclaration()
-        manager.Apply(declaration.AllowBetween(self.rim, held) if on else declaration.ExcludeBetween(self.rim, held))
-
     def tip(self, context) -> tuple[np.ndarray, np.ndarray]:
         X = self.plant.EvalBodyPoseInWorld(self.plant.GetMyContextFromRoot(context), self.cup_body)
         return X.translation(), X.rotation().matrix()[:, 0]
@@ -110,6 +102,21 @@ class _Cup:
         distance, body, p_WN = best
         p_BQ = self.plant.EvalBodyPoseInWorld(self.plant.GetMyContextFromRoot(context), body).inverse().multiply(p_WN)
         return distance, body, p_BQ
+
+    def _rim_off(self, context, body) -> None:
+        """A sealed cup is a point joint: its rim gives with the face, so it must not push on the part it
+        holds (a rigid rim 6 degrees off a lid dug in as the lid turned, 9 N became 41 N and tore the seal)."""
+        self._filter(context, self.plant.GetCollisionGeometriesForBody(body), CollisionFilterDeclaration().ExcludeBetween)
+
+    def rim_on(self, context, object_bodies: dict) -> None:
+        """The rim touches parts again; only once the cup is clear of the face it held (a rim sunk 2 mm
+        into a door it had pushed shut kicked the door open again when contact came back at the release)."""
+        held = [g for b in object_bodies for g in self.plant.GetCollisionGeometriesForBody(self.plant.get_body(BodyIndex(int(b))))]
+        self._filter(context, held, CollisionFilterDeclaration().AllowBetween)
+
+    def _filter(self, context, geometries, declare) -> None:
+        manager = self.scene_graph.collision_filter_manager(self.scene_graph.GetMyMutableContextFromRoot(context))
+        manager.Apply(declare(self.rim, GeometrySet(geometries)))
 
 
 class SuctionCup(_Cup):
@@ -139,7 +146,7 @@ class SuctionCup(_Cup):
         self.plant.SetDistanceConstraintParams(plant_context, self.constraint, DistanceConstraintParams(
             self.cup_body.index(), np.zeros(3), body.index(), p_BQ, rest, self.config.stiffness, self.config.damping))
         self.plant.SetConstraintActiveStatus(plant_context, self.constraint, True)
-        self._rim_contact(context, body, on=False)
+        self._rim_off(context, body)
         return body.name()
 
     def holding_force(self, context) -> float:
@@ -153,9 +160,6 @@ class SuctionCup(_Cup):
         return float(params.stiffness() * max(np.linalg.norm(p_Q - p_P) - params.distance(), 0.0))
 
     def release(self, context) -> None:
-        if self.is_attached(context):
-            params = self.plant.GetDistanceConstraintParams(self.plant.GetMyContextFromRoot(context), self.constraint)
-            self._rim_contact(context, self.plant.get_body(params.bodyB()), on=True)
         self.plant.SetConstraintActiveStatus(self.plant.GetMyMutableContextFromRoot(context), self.constraint, False)
 
 
@@ -218,7 +222,7 @@ class ForceCup(_Cup, LeafSystem):
         p, _ = self.tip(context)
         p_BQ = self.plant.EvalBodyPoseInWorld(self.plant.GetMyContextFromRoot(context), body).inverse().multiply(p)
         self.GetMyMutableContextFromRoot(context).get_mutable_abstract_state(self._seal).set_value(_Seal(int(body.index()), tuple(p_BQ)))
-        self._rim_contact(context, body, on=False)
+        self._rim_off(context, body)
         return body.name()
 
     def holding_force(self, context) -> float:
@@ -226,7 +230,4 @@ class ForceCup(_Cup, LeafSystem):
         return 0.0 if spring is None else float(np.linalg.norm(spring[1]))
 
     def release(self, context) -> None:
-        seal = self.GetMyContextFromRoot(context).get_abstract_state(self._seal).get_value()
-        if seal.body >= 0:
-            self._rim_contact(context, self.plant.get_body(BodyIndex(seal.body)), on=True)
         self.GetMyMutableContextFromRoot(context).get_mutable_abstract_state(self._seal).set_value(_Seal())

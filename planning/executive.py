@@ -309,6 +309,7 @@ class Executive:
         attached body or None."""
         c = self.config
         d = np.asarray(approach, float)
+        self.world.suction.rim_on(self.context, self.world.object_bodies)  # a cup torn off a part may still lie in it
         start, _ = self.cup()
         query_port = self.world.diagram.GetOutputPort("query_object")
         # The press, then (when the cup felt nothing) up to c.search_depth further: the scanned point
@@ -644,6 +645,7 @@ class Executive:
             self._send(self.q_ref, np.zeros(self.n), cup_target=target, pull_dir=np.array([1.0, 0, 0]), cup_axis=axis,
                        k_along=600.0, k_across=600.0)
             self._step()
+        self.world.suction.rim_on(self.context, self.world.object_bodies)
         self.q_ref = self.q()
         self.settle(0.2)
 

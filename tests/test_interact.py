@@ -32,6 +32,15 @@ def test_the_informed_opening_follows_a_fridge_door_to_its_limit_and_closes_it_a
     assert part["errors"]["angle_deg"] < 1.0 and "informed" in part["actions"][-1]
 
 
+def test_a_trash_can_lid_is_reached_round_the_object_and_lifted(tmp_path):
+    # The rule's best points lie at the lid's far corners, across the bin from where the robot ends
+    # its scan: the straight drive there runs through the bin, and a face turned up gives no side to stand on.
+    report = interact(ObjectSource(category="trashcan", seed=0), tmp_path, replay=False, quiet=True, oracle=True)
+    part = report["parts"][0]
+    assert part["success"] and part["restored"] and part["type_correct"]
+    assert part["opened_fraction_first_pull"] > 0.1
+
+
 def test_a_sliding_door_is_pulled_along_its_face_with_the_cup_against_it(tmp_path):
     report = interact(ObjectSource(category="storage", seed=0, variant="sliding"), tmp_path, replay=False, quiet=True, oracle=True)
     part = report["parts"][0]

@@ -125,13 +125,20 @@ def side_door(name: str, y: tuple[float, float], z: tuple[float, float], front_x
     return Part(name, "door", groups, color, joint)
 
 
+# Of the closed door's weight torque per radian: at 0.9 a door let go above 60 degrees swung
+# back shut (and the loop's scan of the opened state saw it closed); at 0.8 it rests near 65.
+BOTTOM_DOOR_SPRING = 0.8
+
+
 def bottom_door(name: str, y: tuple[float, float], z: tuple[float, float], front_x: float,
                 rng: np.random.Generator, color, style: str, thickness: float = 0.03, overlay=0.0) -> Part:
     """A door hinged on its bottom edge, opening downward (dishwasher, oven); ``overlay`` as for ``drawer``.
 
     The hinge runs along the panel's front-bottom edge, so the panel's weight sits behind it
     and holds the closed door shut, as a latch would; once open, a spring balances most of
-    the door's weight, as in a real dishwasher or oven, so it does not drop.
+    the door's weight, as in a real dishwasher or oven, so it does not drop: left a little
+    open it closes, left further open it settles at about 65 degrees (where the weight,
+    growing as the sine, meets the spring, growing with the angle) and stays for the scan.
     """
     oy0, oy1, oz0, oz1 = _margins(overlay)
     y0, y1 = y[0] - oy0, y[1] + oy1
@@ -143,7 +150,7 @@ def bottom_door(name: str, y: tuple[float, float], z: tuple[float, float], front
     mass = PANEL_DENSITY * thickness * (y1 - y0) * (z1 - z0)
     joint = Joint("revolute", origin=(xf + thickness, (y0 + y1) / 2, z0), axis=(0.0, 1.0, 0.0), lower=0.0,
                   upper=float(rng.uniform(1.4, 1.57)), damping=float(rng.uniform(0.5, 2.0)),
-                  friction=float(rng.uniform(0.1, 0.4)), spring=0.9 * mass * 9.81 * (z1 - z0) / 2)
+                  friction=float(rng.uniform(0.1, 0.4)), spring=BOTTOM_DOOR_SPRING * mass * 9.81 * (z1 - z0) / 2)
     return Part(name, "door", groups, color, joint)
 
 
