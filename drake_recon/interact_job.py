@@ -261,7 +261,7 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
             exe.release_and_retreat()
         return o
     if "lost" in rec.reason:  # the last ticks carry a torn-off cup flying free
-        del rec.cup_path[-TRIM_END:], rec.body_path[-TRIM_END:]
+        rec.trim_end(TRIM_END)
     o.fit = fit_motion(np.asarray(rec.cup_path[TRIM_START:]), exe.scale_norm)  # the first ticks carry the seal's settling
     if informed:
         o.q_first_pull = o.q_open
@@ -310,7 +310,7 @@ def _open_further(exe: Executive, world: World, fit: FittedMotion, rec, cup_axis
         points, tangents, last = opening_path(fit, exe.cup()[0], exe.opening)
         why = exe.open_along(points, tangents, rec, cup_axis) if len(points) else "opened fully"
         if "lost" in why:
-            del rec.cup_path[-TRIM_END:], rec.body_path[-TRIM_END:]
+            rec.trim_end(TRIM_END)
             return why
         if why or last:
             exe.hold_still(exe.opening.hold_s, cup_axis)  # the part comes to rest before the cup lets go

@@ -67,8 +67,13 @@ class PullRecord:
     cup_path: list = dc.field(default_factory=list)  # the cup tip in the world, from the robot's own kinematics
     max_force: float = 0.0
     body_path: list = dc.field(default_factory=list)  # the base and torso (believed) at each cup_path sample
+    cup_axes: list = dc.field(default_factory=list)  # the cup's axis at each sample: the way back turns the cup as the way out did
     n_rescans: int = 0
     sim_s: float = 0.0
+
+    def trim_end(self, n: int) -> None:
+        """Drop the last ``n`` samples (a torn-off cup flying free)."""
+        del self.cup_path[-n:], self.body_path[-n:], self.cup_axes[-n:]
 
 
 class Executive:
@@ -512,20 +517,21 @@ class Executive:
         """Drive the cup back along the recorded path, the base and torso back along theirs, then the
         cup a little past its start to seat the part."""
         c = self.config
-        path, body = np.asarray(rec.cup_path)[::-1], np.asarray(rec.body_path)[::-1]
+        path, body, axes = (np.asarray(x)[::-1] for x in (rec.cup_path, rec.body_path, rec.cup_axes))
         end_dir = path[-1] - path[max(len(path) - 5, 0)]
         if np.linalg.norm(end_dir) > 1e-6:
             path = np.vstack([path, path[-1] + overshoot * end_dir / np.linalg.norm(end_dir)])
-            body = np.vstack([body, body[-1]])
+            body, axes = np.vstack([body, body[-1]]), np.vstack([axes, axes[-1]])
         s = _arc_length(path)
-        axis = self.cup()[1]
         t0 = self.now()
         while True:
             along = min((self.now() - t0) * c.restore_speed, s[-1])
             q_ref = self.q_ref.copy()
             q_ref[self.body] = _along(s, body, along)
-            self._send(q_ref, np.zeros(self.n), cup_target=_along(s, path, along), pull_dir=np.array([1.0, 0, 0]), cup_axis=axis,
-                       k_along=700.0, k_across=700.0, f_max=35.0)
+            # The cup turns back as it turned on the way out: a cup held at one angle meets a door turning
+            # under it with its gripper (a fridge door stuck 12 degrees short, 63 N on the cup).
+            self._send(q_ref, np.zeros(self.n), cup_target=_along(s, path, along), pull_dir=np.array([1.0, 0, 0]),
+                       cup_axis=_along(s, axes, along), k_along=700.0, k_across=700.0, f_max=35.0)
             self._step()
             if (self.now() - t0) * c.restore_speed > s[-1] + 0.05:
                 break
@@ -534,9 +540,10 @@ class Executive:
     def record(self, rec: PullRecord) -> np.ndarray:
         """Append the cup tip and the base/torso (the robot's own kinematics) to ``rec``; the cup tip."""
         q = self.q()
-        p, _ = self.scene.cup_pose(q)
+        p, axis = self.scene.cup_pose(q)
         rec.cup_path.append(p.tolist())
         rec.body_path.append(q[self.body].tolist())
+        rec.cup_axes.append(axis.tolist())
         return p
 
     def _force_stop(self, rec: PullRecord, recent: list[float]) -> str:
