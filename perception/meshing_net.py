@@ -35,12 +35,18 @@ QUAD = ((-1, -1), (0, -1), (0, 0), (-1, 0))
 
 @dc.dataclass(frozen=True)
 class UNDCConfig:
-    resolution: int = 48  # cells along the cloud's longest side
+    resolution: int = 48  # cells along the cloud's longest side, in training
+    # ... and when meshing: the features are in cell units, so a finer grid only shows more; on held-out parts
+    # 56 kept more of the handles than 48 (0.61 -> 0.67) at the same CD, 64 more still (0.72) at a worse CD.
+    mesh_resolution: int = 56
     k: int = 8  # nearest points per vertex for its features
     far: float = 3.0  # features saturate this many cells from the cloud
     band: float = 2.0  # an edge can be crossed only with an end within this many cells of a point
     width: int = 32
     blocks: int = 3  # residual blocks of two 3x3x3 convolutions: a receptive field of 15 cells
+    # An edge counts as crossed above this logit (sigmoid 0.27): a missed edge leaves a hole, an extra one
+    # a small flap; on held-out parts -1 kept more of the handles (0.49 -> 0.61) at an equal or lower CD.
+    edge_logit: float = -1.0
 
 
 FEATURES = 8  # nearest point's distance and offset, the k nearest's mean offset, the k-th's distance
@@ -168,10 +174,10 @@ class UNDCNet(nn.Module):
         """The surface through a cloud (N, 3), in the cloud's own frame and units."""
         self.eval()
         points = np.asarray(points, float)
-        grid = Grid.around(points, self.config.resolution)
+        grid = Grid.around(points, self.config.mesh_resolution)
         features = vertex_features(points, grid, self.config)
         logits, local = self(torch.from_numpy(features)[None])
-        edges = (logits[0].numpy() > 0) & edge_band(features, self.config)
+        edges = (logits[0].numpy() > self.config.edge_logit) & edge_band(features, self.config)
         return dual_contour(edges, local[0].permute(1, 2, 3, 0).numpy(), grid)
 
     def save(self, path: Path, card: dict) -> None:
