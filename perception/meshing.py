@@ -21,7 +21,7 @@ from perception.meshing_net import UNDCNet
 
 MESHERS = ("undc", "poisson", "ball_pivoting", "alpha_shape")
 UNDC_WEIGHTS = MODELS_DIR / "meshing.pt"
-DEFAULT_MESHER = "ball_pivoting"
+DEFAULT_MESHER = "undc"
 NORMAL_KNN = 20
 POISSON_DEPTH = 8  # a 256^3 octree over the part: finer than the completion's point spacing
 POISSON_TRIM = 0.05  # share of lowest-density vertices removed (Poisson closes open parts with a balloon)
