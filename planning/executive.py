@@ -460,9 +460,9 @@ class Executive:
     def pull(self, pull_dir: np.ndarray, max_travel: float = np.inf, normal: np.ndarray | None = None) -> PullRecord:
         """The compliant pull with the paper's stop rule; it also ends once the cup travelled ``max_travel``.
         The cup's axis stays against the sealed face (``normal``, from the scan; the pull's own direction
-        without it), turned as the pull's direction turns with the part: a cup left at the pull's angle to
-        the face leans its gripper on a lid that swings up under it (measured: 9 N became 41 N and tore the
-        cup off a trash can's lid when the gripper touched it 10 degrees off the face)."""
+        without it), turned as the pull's direction turns with the part: the paper's approach seals the cup
+        along the pull, up to the cone's 22.5 degrees off the face, and a gripper held there leans on a part
+        that turns under it."""
         c = self.config
         d = np.asarray(pull_dir, float) / np.linalg.norm(pull_dir)
         d0 = d.copy()
