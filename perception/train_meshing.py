@@ -29,6 +29,7 @@ from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer
 from drake_recon.objects.categories import CATEGORIES, generate, seeds_of
 from drake_recon.objects.model import normalisation
+from perception.meshing import mesh_cloud, surface_samples
 from perception.meshing_net import Grid, UNDCConfig, UNDCNet, edge_band, targets, vertex_features
 from perception.weights import model_card, publish, shown
 
@@ -141,16 +142,12 @@ def loss_of(net: UNDCNet, batch: list[torch.Tensor]) -> tuple[torch.Tensor, dict
 
 
 def thin_kept(mesh: trimesh.Trimesh, handle: np.ndarray) -> float:
-    from perception.meshing import surface_samples
-
     samples = surface_samples(mesh, 20000)
     return float(np.mean(cKDTree(samples).query(handle)[0] < THIN_REACH))
 
 
 def validate(net: UNDCNet, parts: list[TruePart], noise: CloudNoise, seed: int = 1) -> dict:
     """Whole held-out parts meshed from completion-like clouds: UNDC beside ball pivoting on the same clouds."""
-    from perception.meshing import mesh_cloud, surface_samples
-
     rng = np.random.default_rng(seed)
     rows = []
     for p in parts:
