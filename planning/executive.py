@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 import open3d as o3d
 from pydrake.systems.analysis import Simulator
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from drake_recon.config import PAPER
@@ -34,6 +35,7 @@ TICK = 0.02  # s, the executive's rate (the controller runs at the plant's step)
 WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
 GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
 MAX_SHIFT, MAX_YAW_DEG = 0.3, 5.0  # m, deg: far beyond the odometry's 3 cm and 1 degree (several sigma, about the world origin)
+ICP_ITERATIONS = 30  # Gauss-Newton steps per correspondence distance (it converges in under ten)
 REGISTER_ROUNDS = 2  # the scan-to-C0 registration of an opened state, restarted once (ICP from several cm off stops short; more rounds wandered on a fridge)
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
@@ -90,9 +92,11 @@ class Executive:
         self.n = scene.n
         self.base = [scene.idx[j] for j in BASE_JOINTS]
         self.body = self.base + [scene.idx[TORSO_JOINT]]  # what drives under the arm in a whole-body opening
-        # Odometry error: true base joints minus what the robot believes. The simulation of the
+        # Odometry error: the planar transform from the world the robot believes in to the true one.
+        # Rigid, as from wheel odometry that integrates body-frame motion from a wrong start pose: a
+        # base driving under a held part keeps one consistent (if shifted) frame. The simulation of the
         # physics uses it; the robot's reasoning never reads it (it only sees its belief).
-        self.base_error = np.zeros(3)
+        self.E = np.eye(4)
         robot = world.scenario.robot
         self.drift_sigma = np.array([robot.localisation_sigma_xy, robot.localisation_sigma_xy,
                                      np.deg2rad(robot.localisation_sigma_yaw_deg)])
@@ -109,12 +113,12 @@ class Executive:
 
     def q(self) -> np.ndarray:
         q = self._true_q()
-        q[self.base] -= self.base_error
+        q[self.base] = _moved_base(np.linalg.inv(self.E), q[self.base])
         return q
 
     def belief_to_true(self) -> np.ndarray:
         """4x4 from the believed world frame to the true one (the base's pose error)."""
-        return _planar(self._true_q()[self.base]) @ np.linalg.inv(_planar(self.q()[self.base]))
+        return self.E.copy()
 
     def cup(self) -> tuple[np.ndarray, np.ndarray]:
         """Cup tip and axis from the robot's joint state (its own kinematics, believed frame)."""
@@ -123,7 +127,7 @@ class Executive:
     def _send(self, q_ref, v_ref, **task) -> None:
         """Commands in the believed frame; the robot executes them relative to its true base."""
         q_ref = np.asarray(q_ref, float).copy()
-        q_ref[self.base] += self.base_error
+        q_ref[self.base] = _moved_base(self.E, q_ref[self.base])
         if task.get("cup_target") is not None:
             T = self.belief_to_true()
             task["cup_target"] = T[:3, :3] @ task["cup_target"] + T[:3, 3]
@@ -144,13 +148,15 @@ class Executive:
         the scenario's sigma, reached gradually on the way): odometry, not a random walk."""
         q0, q1 = jp.at(0.0)[0], jp.at(jp.duration)[0]
         travel = float(np.linalg.norm(q1[self.base[:2]] - q0[self.base[:2]]) + 0.5 * abs(q1[self.base[2]] - q0[self.base[2]]))
-        start_error = self.base_error.copy()
-        end_error = self.rng.normal(0.0, 1.0, 3) * self.drift_sigma if travel > 0.05 else start_error
+        start_error = end_error = _planar_params(self.E)
+        if travel > 0.05:  # a fresh error of the base's own pose where it ends up
+            B = _planar(q1[self.base])
+            end_error = _planar_params(B @ _planar(self.rng.normal(0.0, 1.0, 3) * self.drift_sigma) @ np.linalg.inv(B))
         t0 = self.now()
         while self.now() - t0 < jp.duration + 0.3:
             q, v = jp.at(self.now() - t0 + TICK)
             blend = min((self.now() - t0) / max(jp.duration, 1e-6), 1.0)
-            self.base_error = start_error + blend * (end_error - start_error)
+            self.E = _planar(start_error + blend * (end_error - start_error))
             self.q_ref = q
             self._send(q, v)
             self._step()
@@ -453,8 +459,8 @@ class Executive:
         q_b = self.q()[self.base]
         p = T[:3, :3] @ np.array([q_b[0], q_b[1], 0.0]) + T[:3, 3]
         correction = np.array([p[0] - q_b[0], p[1] - q_b[1], np.arctan2(T[1, 0], T[0, 0])])
-        self.base_error -= correction
-        self.q_ref[self.base] += correction
+        self.E = self.E @ np.linalg.inv(T)
+        self.q_ref[self.base] = _moved_base(T, self.q_ref[self.base])
         return correction
 
     def pull(self, pull_dir: np.ndarray, max_travel: float = np.inf, normal: np.ndarray | None = None) -> PullRecord:
@@ -658,23 +664,50 @@ class Executive:
 
 
 def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06) -> np.ndarray:
-    """Point-to-plane ICP (Open3D) of ``source`` onto ``target``, kept planar (x, y, yaw): 4x4. A result
-    beyond what odometry can be off (MAX_SHIFT, MAX_YAW_DEG) is ICP sliding along a box's faces, and
-    the identity is returned instead (an opened microwave's scan came back turned by 25 degrees)."""
-    src = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(source, float)))
-    tgt = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(target, float)))
-    src, tgt = src.voxel_down_sample(0.005), tgt.voxel_down_sample(0.005)
+    """Point-to-plane ICP of ``source`` onto ``target`` in the base's three degrees of freedom (x, y, yaw):
+    4x4. Hand-written because Open3D's ICP solves for all six: on a view of one fridge door its fine stages
+    tilted the cloud by a degree, and that tilt times the door's height came back as 3 to 6 cm of slide once
+    cut to planar. Gauss-Newton with a Huber weight, the correspondence distance shrinking from
+    ``max_distance``. A result beyond what odometry can be off (MAX_SHIFT, MAX_YAW_DEG) is ICP sliding along
+    a box's faces, and the identity is returned instead (an opened microwave's scan came back turned by 25
+    degrees)."""
+    src = np.asarray(_cloud(source).voxel_down_sample(0.005).points)
+    tgt = _cloud(target).voxel_down_sample(0.005)
     tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
-    T = np.eye(4)
-    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=100)
-    for dist in (max_distance, max_distance / 3, max_distance / 6, max_distance / 12):
-        T = o3d.pipelines.registration.registration_icp(
-            src, tgt, dist, T, o3d.pipelines.registration.TransformationEstimationPointToPlane(), criteria).transformation
-        yaw = np.arctan2(T[1, 0], T[0, 0])
-        T = _planar(np.array([T[0, 3], T[1, 3], yaw]))
-    if np.linalg.norm(T[:2, 3]) > MAX_SHIFT or abs(np.degrees(yaw)) > MAX_YAW_DEG:
+    points, normals = np.asarray(tgt.points), np.asarray(tgt.normals)
+    tree = cKDTree(points)
+    centre = src.mean(0)  # turning about the cloud's own centre keeps the yaw and the shift apart
+    x = np.zeros(3)
+    for dist in (max_distance, max_distance / 3):  # a finer stage fits C0's noise: yaw off 0.21 instead of 0.14 degrees (8 logged views)
+        for _ in range(ICP_ITERATIONS):
+            p = _turned(src - centre, x)
+            d, j = tree.query(p + centre, distance_upper_bound=dist)
+            ok = np.isfinite(d)
+            if ok.sum() < 10:
+                return np.eye(4)
+            p, n = p[ok], normals[j[ok]]
+            r = np.sum((p + centre - points[j[ok]]) * n, axis=1)
+            J = np.column_stack([n[:, 0], n[:, 1], (p[:, 0] - x[0]) * n[:, 1] - (p[:, 1] - x[1]) * n[:, 0]])
+            w = 1.0 / np.maximum(np.abs(r) / (dist / 3), 1.0)
+            step = -np.linalg.solve(J.T @ (J * w[:, None]) + 1e-9 * np.eye(3), J.T @ (w * r))
+            x += step
+            if np.linalg.norm(step) < 1e-4:
+                break
+    T = _planar(np.array([0.0, 0.0, x[2]]))
+    T[:2, 3] = centre[:2] - T[:2, :2] @ centre[:2] + x[:2]
+    if np.linalg.norm(T[:2, 3]) > MAX_SHIFT or abs(np.degrees(x[2])) > MAX_YAW_DEG:
         return np.eye(4)
     return T
+
+
+def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+
+
+def _turned(p: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Points ``p`` turned by yaw x[2] about the origin, then shifted by (x[0], x[1])."""
+    c, s = np.cos(x[2]), np.sin(x[2])
+    return p @ np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]]) + np.array([x[0], x[1], 0.0])
 
 
 def _arc_length(path: np.ndarray) -> np.ndarray:
@@ -694,6 +727,16 @@ def _planar(xy_yaw: np.ndarray) -> np.ndarray:
     x, y, th = xy_yaw
     c, s = np.cos(th), np.sin(th)
     return np.array([[c, -s, 0, x], [s, c, 0, y], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
+
+
+def _planar_params(T: np.ndarray) -> np.ndarray:
+    return np.array([T[0, 3], T[1, 3], np.arctan2(T[1, 0], T[0, 0])])
+
+
+def _moved_base(T: np.ndarray, base: np.ndarray) -> np.ndarray:
+    """Base joints (x, y, yaw) of the pose ``base`` carried by the planar 4x4 ``T``; the yaw stays unwrapped."""
+    X = T @ _planar(base)
+    return np.array([X[0, 3], X[1, 3], base[2] + np.arctan2(T[1, 0], T[0, 0])])
 
 
 def _unwrap_near(angle: float, ref: float) -> float:
