@@ -678,7 +678,7 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06)
     tree = cKDTree(points)
     centre = src.mean(0)  # turning about the cloud's own centre keeps the yaw and the shift apart
     x = np.zeros(3)
-    for dist in (max_distance, max_distance / 3):  # a finer stage fits C0's noise: yaw off 0.21 instead of 0.14 degrees (8 logged views)
+    for dist in (max_distance, max_distance / 3, max_distance / 6, max_distance / 12):  # stopped at a third, side views came out a degree off
         for _ in range(ICP_ITERATIONS):
             p = _turned(src - centre, x)
             d, j = tree.query(p + centre, distance_upper_bound=dist)
