@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -145,6 +146,13 @@ def cmd_train(args) -> None:
         train(MeshingTrainConfig(seed=args.seed, **_given(args, "out", "steps", "batch", "per_category")), quiet=args.quiet)
 
 
+def cmd_calibrate(args) -> None:
+    from drake_recon.calibrate_job import calibrate_interaction
+
+    with tempfile.TemporaryDirectory(prefix="calibrate_") as work:
+        calibrate_interaction([Path(m) for m in args.model], args.per_category, Path(work), quiet=args.quiet)
+
+
 def _given(args, *names: str) -> dict:
     """The options the user set, so that the training configs keep their own defaults."""
     return {n: getattr(args, n) for n in names if getattr(args, n) is not None}
@@ -252,6 +260,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("calibrate", help="the interaction network's T_a on the robot's own scans of held-out training objects")
+    p.add_argument("kind", choices=("interaction",))
+    p.add_argument("--model", nargs="+", default=[str(MODELS_DIR / f) for f in ("interaction.pt", "interaction_where2act.pt")],
+                   help="weights whose model cards get T_a (default: both label sources, from the same scans)")
+    p.add_argument("--per-category", type=int, default=4, help="held-out training objects per category (at most 4)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_calibrate)
 
     p = sub.add_parser("demo", help="the main job on the embedded default object")
     p.add_argument("--out", default="runs/demo")

@@ -46,32 +46,11 @@ def object_states(category: str, seed: int, config: InteractionDataConfig) -> di
     """All labelled states of one generated object, stacked (deterministic in category and seed)."""
     rng = np.random.default_rng([CATEGORIES.index(category), seed, 7])
     with generated(category, seed) as (tmp, gt, world, scanner):
-        context = world.diagram.CreateDefaultContext()
-        c0 = scanner.scan(context, rng)
-        moving = [k for k, p in enumerate(gt.parts) if p.joint is not None and not p.behind]
-        revealed = {}
-        masks = [()] + [tuple(sorted(rng.choice(moving, size=rng.integers(1, len(moving) + 1), replace=False)))
-                        for _ in range(config.masked_states if moving else 0)]
-        for k in sorted({k for m in masks for k in m}):
-            context = world.diagram.CreateDefaultContext()
-            world.set_open_fractions(context, {gt.parts[k].name: 1.0})
-            ck = scanner.scan(context, rng)
-            keep = ck.interior & (ck.part_ids == 0)  # P^2: newly seen static interior
-            revealed[k] = (ck.points[keep], ck.normals[keep], ck.part_ids[keep])
+        c0 = scanner.scan(world.diagram.CreateDefaultContext(), rng)
         T_NS = scan_frame(c0.points)
-        joints = {k: (gt.parts[k].joint.type, gt.parts[k].joint.origin_world, gt.parts[k].joint.direction_world) for k in moving}
         labeller = Where2ActLabeller(tmp) if config.where2act_pulls else None
         out = {key: [] for key in ("xyz", "normals", "part_ids", "dirs", "scores", "w2a_idx", "w2a_dirs", "w2a_success")}
-        for masked in masks:
-            keep = ~np.isin(c0.part_ids, masked)
-            pts = np.concatenate([c0.points[keep]] + [revealed[k][0] for k in masked])
-            nrm = np.concatenate([c0.normals[keep]] + [revealed[k][1] for k in masked])
-            ids = np.concatenate([c0.part_ids[keep]] + [revealed[k][2] for k in masked])
-            ok = sealable(pts, nrm, ids)
-            idx = farthest_point_indices(pts, config.n_points, rng)
-            pts, nrm, ids, ok = pts[idx], nrm[idx], ids[idx], ok[idx]
-            live = {k: j for k, j in joints.items() if k not in masked}
-            dirs, scores = rule_labels(pts, nrm, ids, live, ok, rng, config.n_dirs)
+        for pts, nrm, ids, dirs, scores in labelled_states(c0, gt, world, scanner, rng, config):
             out["xyz"].append((pts @ T_NS[:3, :3].T + T_NS[:3, 3]).astype(np.float32))
             out["normals"].append(nrm.astype(np.float32))
             out["part_ids"].append(ids.astype(np.int8))
@@ -87,6 +66,36 @@ def object_states(category: str, seed: int, config: InteractionDataConfig) -> di
     arrays = {k: np.stack(v) for k, v in out.items() if v}
     arrays["T_NS"] = T_NS
     return arrays
+
+
+def labelled_states(c0, gt, world, scanner, rng: np.random.Generator, config: InteractionDataConfig) -> list[tuple]:
+    """The rest-state scan ``c0`` (world frame) and ``config.masked_states`` states the loop leaves after
+    reconstructing random sets of parts (their points out, the static interior their opening revealed in,
+    from the free-camera ``scanner``), each as FPS points, normals, part ids and rule-labelled directions
+    and scores (world frame)."""
+    moving = [k for k, p in enumerate(gt.parts) if p.joint is not None and not p.behind]
+    masks = [()] + [tuple(sorted(rng.choice(moving, size=rng.integers(1, len(moving) + 1), replace=False)))
+                    for _ in range(config.masked_states if moving else 0)]
+    revealed = {}
+    for k in sorted({k for m in masks for k in m}):
+        context = world.diagram.CreateDefaultContext()
+        world.set_open_fractions(context, {gt.parts[k].name: 1.0})
+        ck = scanner.scan(context, rng)
+        keep = ck.interior & (ck.part_ids == 0)  # P^2: newly seen static interior
+        revealed[k] = (ck.points[keep], ck.normals[keep], ck.part_ids[keep])
+    joints = {k: (gt.parts[k].joint.type, gt.parts[k].joint.origin_world, gt.parts[k].joint.direction_world) for k in moving}
+    states = []
+    for masked in masks:
+        keep = ~np.isin(c0.part_ids, masked)
+        pts = np.concatenate([c0.points[keep]] + [revealed[k][0] for k in masked])
+        nrm = np.concatenate([c0.normals[keep]] + [revealed[k][1] for k in masked])
+        ids = np.concatenate([c0.part_ids[keep]] + [revealed[k][2] for k in masked])
+        ok = sealable(pts, nrm, ids)
+        idx = farthest_point_indices(pts, config.n_points, rng)
+        pts, nrm, ids, ok = pts[idx], nrm[idx], ids[idx], ok[idx]
+        live = {k: j for k, j in joints.items() if k not in masked}
+        states.append((pts, nrm, ids, *rule_labels(pts, nrm, ids, live, ok, rng, config.n_dirs)))
+    return states
 
 
 def build_dataset(out: Path, config: InteractionDataConfig) -> list[Path]:

@@ -69,9 +69,14 @@ class InteractionNet(nn.Module):
 
     @property
     def T_a(self) -> tuple[float, str]:
-        """The map threshold for termination: calibrated on held-out objects at training, else the paper's."""
-        calibrated = getattr(self, "card", {}).get("metrics", {}).get("T_a_calibrated")
-        return (float(calibrated), "calibrated on held-out training objects (model card)") if calibrated else (PAPER.T_a, "the paper's")
+        """The map threshold for termination: calibrated on the robot's scans of held-out objects
+        (``drake-recon calibrate interaction``), else on their free-camera scans at training, else the paper's."""
+        metrics = getattr(self, "card", {}).get("metrics", {})
+        if metrics.get("T_a_robot"):
+            return float(metrics["T_a_robot"]), "calibrated on the robot's scans of held-out training objects (model card)"
+        if metrics.get("T_a_calibrated"):
+            return float(metrics["T_a_calibrated"]), "calibrated on held-out training objects (model card)"
+        return PAPER.T_a, "the paper's"
 
     def save(self, path: Path, card: dict) -> None:
         save_weights(path, dc.asdict(self.config), self.state_dict(), card)

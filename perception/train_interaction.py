@@ -170,21 +170,32 @@ def evaluate(net: InteractionNet, states: States) -> dict[str, float]:
             cos_err.append((1 - (net.propose(f)[0] * best_dir).sum(-1))[works].mean().item())
         I = net.interactable(f)[0]
         maps.append(I.numpy())
-        live.append(bool(works.sum() >= PAPER.T_c))
+        live.append(is_live(b["scores"][0].numpy()))
         if live[-1]:
             top_good += best_score[I.argmax()].item() > 0.5
     net.train()
-    live = np.array(live)
-
-    def correct(T_a: float) -> float:
-        stops = np.array([np.count_nonzero(I > T_a) < PAPER.T_c for I in maps])
-        return float(np.mean(stops != live))
-
-    scores = [correct(t) for t in T_A_GRID]
-    best = int(len(scores) - 1 - np.argmax(scores[::-1]))
+    T_a, correct = calibrate_T_a(maps, live)
     return {"critic_mse": float(np.mean(mse)), "proposal_1_minus_cos": float(np.mean(cos_err)) if cos_err else float("nan"),
-            "top_point_good": top_good / max(int(live.sum()), 1), "termination_correct": correct(PAPER.T_a),
-            "T_a_calibrated": float(T_A_GRID[best]), "termination_correct_calibrated": scores[best]}
+            "top_point_good": top_good / max(int(sum(live)), 1), "termination_correct": termination_correct(maps, live, PAPER.T_a),
+            "T_a_calibrated": T_a, "termination_correct_calibrated": correct}
+
+
+def is_live(scores: np.ndarray) -> bool:
+    """A state the loop must go on from: at least T_c points with a working pull (rule scores (N, K))."""
+    return bool(np.count_nonzero(scores.max(-1) > 0) >= PAPER.T_c)
+
+
+def termination_correct(maps: list[np.ndarray], live: list[bool], T_a: float) -> float:
+    """The share of states where the termination rule at ``T_a`` stops exactly on the states that are not live."""
+    stops = np.array([np.count_nonzero(I > T_a) < PAPER.T_c for I in maps])
+    return float(np.mean(stops != np.array(live)))
+
+
+def calibrate_T_a(maps: list[np.ndarray], live: list[bool]) -> tuple[float, float]:
+    """The T_a of the grid at which termination is right most often (ties: the higher), and that share."""
+    scores = [termination_correct(maps, live, t) for t in T_A_GRID]
+    best = int(len(scores) - 1 - np.argmax(scores[::-1]))
+    return float(T_A_GRID[best]), scores[best]
 
 
 def train(config: TrainConfig, quiet: bool = False) -> dict:

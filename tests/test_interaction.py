@@ -11,7 +11,7 @@ from perception.interaction_data import InteractionDataConfig, object_states
 from perception.interaction_net import InteractionNet
 from perception.interaction_rules import cone_directions, raw_scores
 from perception.systems import InteractionSystem, point_cloud
-from perception.train_interaction import TrainConfig, train
+from perception.train_interaction import TrainConfig, calibrate_T_a, train
 
 
 def test_cone_directions_stay_in_the_cone_per_point():
@@ -124,7 +124,10 @@ def test_missing_data_and_weights_are_one_line_errors(tmp_path, capsys):
 def test_shipped_weights_load_with_their_card():
     net = InteractionNet.load(MODELS_DIR / "interaction.pt")
     m = net.card["metrics"]
-    assert m["termination_correct_calibrated"] > 0.8 and m["top_point_good"] > 0.5 and net.T_a[0] == m["T_a_calibrated"]
+    assert m["termination_correct_calibrated"] > 0.8 and m["top_point_good"] > 0.5
+    # The loop judges the robot's own scans: the card's T_a from them (drake-recon calibrate interaction) wins.
+    assert net.T_a == (m["T_a_robot"], "calibrated on the robot's scans of held-out training objects (model card)")
+    assert m["termination_correct_robot"] > m["termination_correct_robot_at_free_camera_T_a"]
     assert (MODELS_DIR / "interaction.md").is_file()
 
 
@@ -132,3 +135,11 @@ def test_interact_without_weights_is_a_one_line_error(tmp_path, capsys):
     code = main(["interact", "--category", "storage", "--seed", "1", "--model", str(tmp_path / "none.pt"), "--out", str(tmp_path / "run")])
     assert code == 2 and "train interaction" in capsys.readouterr().err
     assert not (tmp_path / "run" / "object").exists()  # refused before any work
+
+
+def test_T_a_calibration_picks_the_threshold_that_stops_only_on_dead_states():
+    rng = np.random.default_rng(0)
+    live_map = np.concatenate([rng.uniform(0.0, 0.5, 4000), rng.uniform(0.56, 0.6, 96)])  # peaks just under 0.6
+    dead_map = rng.uniform(0.0, 0.5, 4096)
+    T_a, correct = calibrate_T_a([live_map, dead_map, live_map], [True, False, True])
+    assert correct == 1.0 and T_a == 0.55  # 0.5 and 0.55 both separate them: ties go to the higher
