@@ -465,16 +465,22 @@ class Executive:
 
     def pull(self, pull_dir: np.ndarray, max_travel: float = np.inf, normal: np.ndarray | None = None) -> PullRecord:
         """The compliant pull with the paper's stop rule; it also ends once the cup travelled ``max_travel``.
-        The cup's axis stays against the sealed face (``normal``, from the scan; the pull's own direction
-        without it), turned as the pull's direction turns with the part: the paper's approach seals the cup
-        along the pull, up to the cone's 22.5 degrees off the face, and a gripper held there leans on a part
-        that turns under it."""
+        The cup's axis stays against the sealed face (``normal``, from the scan, where it lies within the
+        cone of the axis the cup sealed with; that axis otherwise), turned as the pull's direction turns with
+        the part: the paper's approach seals the cup along the pull, up to the cone's 22.5 degrees off the
+        face, and a gripper held there leans on a part that turns under it."""
         c = self.config
         d = np.asarray(pull_dir, float) / np.linalg.norm(pull_dir)
         d0 = d.copy()
-        face = -d if normal is None else -np.asarray(normal, float) / np.linalg.norm(normal)  # scan normals face the camera
+        ref, sealed = self.cup()
+        face = sealed
+        if normal is not None:  # scan normals face the camera
+            n = -np.asarray(normal, float) / np.linalg.norm(normal)
+            # A normal further off the sealed axis than the cone is the scan's noise by an edge or a handle: turning
+            # the cup that far at once tore it off (a network's pick on a dishwasher door, 29 degrees: 54 N at once).
+            if np.dot(n, sealed) >= np.cos(np.deg2rad(PAPER.cone_half_angle_deg)):
+                face = n
         rec = PullRecord()
-        ref, _ = self.cup()
         last_cloud = self.head_cloud()
         t0 = self.now()
         next_scan = t0 + PAPER.rescan_period_s
