@@ -45,6 +45,7 @@ MAX_ATTEMPTS = 3  # oracle: actions per part before it is reported as failed
 DEFAULT_MODEL = MODELS_DIR / "interaction.pt"
 MIN_OPENED = 0.1  # evaluation: share of the joint range a successful pull opens at least
 ORACLE_MARGIN = 0.03  # m; every scan point this close to the oracle's point must be sealable too
+ORACLE_MIN_RIM = 10  # points with a full rim the oracle needs before it insists on the rim
 MIN_TRAVEL = 0.05  # m; the robot retries elsewhere when its cup moved less than this
 INNER_SCAN_POINTS = 24000  # the scan for a part behind another: at 8,192 a drawer deep in its compartment had no
 # sealable patch (under 4 points within the cup's radius), at 24,000 it had hundreds
@@ -100,7 +101,9 @@ def oracle_actions(scan: Scan, gt: GroundTruth, part_index: int, rng: np.random.
     # this margin it chose points by free edges: a fridge door gave no seal, a storage door's short
     # pull fitted 90 degrees off (bench robot E_mo_dir 4.5, with the margin 0.002).
     rim = ok & np.array([ok[nb].all() for nb in cKDTree(scan.points).query_ball_point(scan.points, ORACLE_MARGIN)])
-    ok = rim if rim.any() else ok  # a small face seen at a slant (a drawer behind a door) may have no full rim
+    # A small face seen at a slant (a drawer behind a door) may have no full rim, or so few rim points that
+    # the rule's per-part min-max scores them all 0 (one point: no candidate at all).
+    ok = rim if rim.sum() >= ORACLE_MIN_RIM else ok
     if not ok.any():
         return []
     axis = np.asarray(j.direction_world, float)
