@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from drake_recon.errors import InputError
 from drake_recon.objects.categories import CATEGORIES, seeds_of
 from drake_recon.objects.source import ObjectSource
 from drake_recon.world import Scenario, build_world
@@ -54,7 +55,10 @@ def robot_states(job: tuple[str, int, str]) -> list[tuple[np.ndarray, np.ndarray
 def held_out_seeds(per_category: int) -> list[int]:
     """The seeds the interaction training held out for its card (``split_files``: the last share of its data's seeds)."""
     seeds = seeds_of("train", InteractionDataConfig().per_category)
-    return seeds[len(seeds) - max(1, round(TrainConfig().val_share * len(seeds))):][:per_category]
+    held = seeds[len(seeds) - max(1, round(TrainConfig().val_share * len(seeds))):]
+    if not 1 <= per_category <= len(held):
+        raise InputError(f"--per-category must be 1 to {len(held)}: the training held out {len(held)} objects per category")
+    return held[:per_category]
 
 
 def calibrate_interaction(models: list[Path], per_category: int, work: Path, quiet: bool = False) -> dict[str, dict]:

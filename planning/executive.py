@@ -35,7 +35,7 @@ TICK = 0.02  # s, the executive's rate (the controller runs at the plant's step)
 WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
 GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
 MAX_SHIFT, MAX_YAW_DEG = 0.3, 5.0  # m, deg: far beyond the odometry's 3 cm and 1 degree (several sigma, about the world origin)
-ICP_ITERATIONS = 30  # Gauss-Newton steps per correspondence distance (it converges in under ten)
+ICP_ITERATIONS = 30  # at most, Gauss-Newton steps per correspondence distance (each stops once a step is under 1e-4)
 REGISTER_ROUNDS = 2  # the scan-to-C0 registration of an opened state, restarted once (ICP from several cm off stops short; more rounds wandered on a fridge)
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
@@ -672,7 +672,7 @@ class Executive:
 def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06) -> np.ndarray:
     """Point-to-plane ICP of ``source`` onto ``target`` in the base's three degrees of freedom (x, y, yaw):
     4x4. Hand-written because Open3D's ICP solves for all six: on a view of one fridge door its fine stages
-    tilted the cloud by a degree, and that tilt times the door's height came back as 3 to 6 cm of slide once
+    tilted the cloud by a degree, and that tilt times the door's height came back as 3 to 10 cm of slide once
     cut to planar. Gauss-Newton with a Huber weight, the correspondence distance shrinking from
     ``max_distance``. A result beyond what odometry can be off (MAX_SHIFT, MAX_YAW_DEG) is ICP sliding along
     a box's faces, and the identity is returned instead (an opened microwave's scan came back turned by 25

@@ -117,6 +117,10 @@ def test_bad_clouds_are_refused(tiny_model, states):
 def test_missing_data_and_weights_are_one_line_errors(tmp_path, capsys):
     assert main(["train", "interaction", "--data", str(tmp_path / "none"), "--out", str(tmp_path / "m.pt")]) == 2
     assert "drake-recon data interaction" in capsys.readouterr().err
+    assert main(["calibrate", "interaction", "--model", str(tmp_path / "absent.pt")]) == 2
+    assert "train interaction" in capsys.readouterr().err
+    assert main(["calibrate", "interaction", "--per-category", "9"]) == 2  # only 4 per category were held out
+    assert "held out 4" in capsys.readouterr().err
     with pytest.raises(InputError, match="train interaction"):
         InteractionNet.load(tmp_path / "absent.pt")
 
