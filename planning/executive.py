@@ -451,17 +451,12 @@ class Executive:
             views.append(dc.replace(view, points=view.points @ T[:3, :3].T + T[:3, 3], X_WC=T @ view.X_WC))
         return self.scanner.fuse(self.context, views, self.rng, n_points)
 
-    def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> np.ndarray:
-        """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief;
-        returns the correction (dx, dy, dyaw)."""
+    def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+        """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief."""
         view = self.capture()
         T = register(_unmoved(view.points, moved), _unmoved(c0.points, moved))  # believed frame -> C0's frame
-        q_b = self.q()[self.base]
-        p = T[:3, :3] @ np.array([q_b[0], q_b[1], 0.0]) + T[:3, 3]
-        correction = np.array([p[0] - q_b[0], p[1] - q_b[1], np.arctan2(T[1, 0], T[0, 0])])
         self.E = self.E @ np.linalg.inv(T)
         self.q_ref[self.base] = _moved_base(T, self.q_ref[self.base])
-        return correction
 
     def pull(self, pull_dir: np.ndarray, max_travel: float = np.inf, normal: np.ndarray | None = None) -> PullRecord:
         """The compliant pull with the paper's stop rule; it also ends once the cup travelled ``max_travel``.
