@@ -35,10 +35,10 @@ from perception.interaction_rules import rule_labels, sealable
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan, Scanner
 from perception.systems import InteractionSystem, point_cloud
-from planning.executive import Executive, PullConfig
+from planning.executive import FOLLOW_NO_FURTHER, Executive, PullConfig
 from drake_recon.metrics import axis_errors
 from planning.motion_fit import FittedMotion, disturbed, fit_motion
-from planning.opening import OpeningConfig, opening_path
+from planning.opening import OpeningConfig, opening_direction, opening_path
 from planning.scene import PlanningScene
 
 MAX_ATTEMPTS = 3  # oracle: actions per part before it is reported as failed
@@ -317,6 +317,9 @@ def _open_further(exe: Executive, world: World, fit: FittedMotion, rec, cup_axis
             return why
         if why or last:
             exe.hold_still(exe.opening.hold_s, cup_axis)  # the part comes to rest before the cup lets go
+            if why == FOLLOW_NO_FURTHER and opening_direction(fit, exe.cup()[0][None])[0, 2] < -exe.opening.fall_descent:
+                exe.yield_to_part(exe.opening.fall_s, rec)
+                return f"{why}; the arm went limp and the part's weight opened it further"
             return why or "opened fully"
         fit = fit_motion(np.asarray(rec.cup_path[TRIM_START:]), exe.scale_norm)
 

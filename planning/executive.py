@@ -39,6 +39,8 @@ ICP_ITERATIONS = 30  # at most, Gauss-Newton steps per correspondence distance (
 REGISTER_ROUNDS = 2  # the scan-to-C0 registration of an opened state, restarted once (ICP from several cm off stops short; more rounds wandered on a fridge)
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
+FOLLOW_NO_FURTHER = "the robot can follow the fitted motion no further"
+LIMP_DAMPING = 5.0  # N s/m at the cup of a limp arm: the impedance's 40 slowed a door settling on its spring to a 1.3 s time constant
 
 
 @dc.dataclass
@@ -582,8 +584,12 @@ class Executive:
             box = ((x - c.base_step, x + c.base_step), (y - c.base_step, y + c.base_step), (th - c.base_yaw_step, th + c.base_yaw_step))
             nominal = q_prev.copy()
             nominal[arm] = posture
-            q = self.scene.solve_ik(p, -t if cup_axis is None else cup_axis, q_prev, base_box=box, angle_tol_deg=5.0,
-                                    min_distance=0.0, q_nominal=nominal)
+            q = None
+            for tol in (5.0, PAPER.cone_half_angle_deg):
+                q = self.scene.solve_ik(p, -t if cup_axis is None else cup_axis, q_prev, base_box=box, angle_tol_deg=tol,
+                                        min_distance=0.0, q_nominal=nominal)
+                if q is not None:
+                    break
             if q is None or np.max(np.abs(q[arm] - q_prev[arm])) > 0.6:
                 break
             plan.append(q)
@@ -596,11 +602,9 @@ class Executive:
         progress; appends to ``rec`` and returns why it stopped ("" at the end of the waypoints)."""
         plan = self.plan_opening(points, tangents, cup_axis)
         if not plan:
-            return "no whole-body pose follows the fitted motion further"
+            return FOLLOW_NO_FURTHER
         why = self._track(points[:len(plan)], tangents[:len(plan)], plan, rec, cup_axis)
-        if not why and len(plan) < len(points):
-            return "the robot can follow the fitted motion no further"
-        return why
+        return FOLLOW_NO_FURTHER if not why and len(plan) < len(points) else why
 
     def hold_still(self, duration: float, cup_axis: np.ndarray | None = None) -> None:
         """Hold the cup where it is (the part it holds comes to rest)."""
@@ -611,12 +615,25 @@ class Executive:
                        k_across=self.config.k_along, f_max=self.config.f_max)
             self._step()
 
+    def yield_to_part(self, duration: float, rec: PullRecord) -> None:
+        """Keep the seal and let the arm go limp (gravity-compensated, damped, no stiffness) for ``duration``:
+        the held part's own weight carries the cup on along its path, which goes on being recorded. The
+        arm's reach binds a cup held against the face; a point cup that may tilt on it goes further."""
+        t0 = self.now()
+        while self.now() - t0 < duration:
+            p, axis = self.cup()
+            self.record(rec)
+            self._send(self.q_ref, np.zeros(self.n), cup_target=p, pull_dir=-axis, cup_axis=axis, k_along=0.0, k_across=0.0,
+                       d_task=LIMP_DAMPING, f_max=self.config.f_max)
+            self._step()
+
     def _track(self, points: np.ndarray, tangents: np.ndarray, plan: list, rec: PullRecord, cup_axis: np.ndarray | None) -> str:
         """Track planned waypoints (``plan`` holds a whole-body q for each); why it stopped, "" at their end."""
         c = self.opening
         path = np.vstack([self.cup()[0], points])
         dirs = np.vstack([tangents[:1], tangents])
         body = np.vstack([self.q()[self.body], np.asarray(plan)[:, self.body]])
+        axes = np.vstack([self.cup()[1]] + [self.scene.cup_pose(q)[1] for q in plan])
         s = _arc_length(path)
         progress = ref_s = best = 0.0
         t0 = t_best = self.now()
@@ -635,7 +652,8 @@ class Executive:
             q_ref = self.q_ref.copy()
             q_ref[self.body] = _along(s, body, progress)
             self._send(q_ref, np.zeros(self.n), cup_target=_along(s, path, ref_s), pull_dir=d / np.linalg.norm(d),
-                       cup_axis=cup_axis, k_along=self.config.k_along, k_across=self.config.k_across, f_max=self.config.f_max)
+                       cup_axis=_along(s, axes, ref_s) if cup_axis is None else cup_axis, k_along=self.config.k_along,
+                       k_across=self.config.k_across, f_max=self.config.f_max)
             self._step()
             self.q_ref = q_ref
             why = self._force_stop(rec, recent)

@@ -37,6 +37,11 @@ class OpeningConfig:
     hold_s: float = 0.8  # s the cup holds still at the end, so the part comes to rest before it is let go
     base_step: float = 0.12  # m the base may move between consecutive waypoints
     base_yaw_step: float = 0.25  # rad, likewise
+    # Where the arm can follow no further and the held point goes down as the part opens (a bottom-hinged
+    # door whose face turns to the floor), the arm goes limp on the sealed cup: the part's weight opens it
+    # further, to where its spring holds it.
+    fall_descent: float = 0.5  # the opening direction's downward component beyond which the part is let fall
+    fall_s: float = 3.0  # s the limp arm gives the part to come to rest
 
 
 def opening_path(fit: FittedMotion, cup: np.ndarray, config: OpeningConfig) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -48,13 +53,21 @@ def opening_path(fit: FittedMotion, cup: np.ndarray, config: OpeningConfig) -> t
         remaining = config.drawer_max_m - fit.range
         n = int(min(remaining, config.chunk_m) / config.step_m + 1e-6)
         s = np.arange(1, n + 1) * config.step_m
-        return cup + np.outer(s, a), np.tile(a, (len(s), 1)), remaining <= config.chunk_m
+        points = cup + np.outer(s, a)
+        return points, opening_direction(fit, points), remaining <= config.chunk_m
     remaining = np.deg2rad(config.door_cap_deg) - fit.range
     step = np.deg2rad(config.step_deg)
     n = int(min(remaining, np.deg2rad(config.chunk_deg)) / step + 1e-6)
     angles = np.arange(1, n + 1) * step
     R = Rotation.from_rotvec(np.outer(angles, a))
     points = fit.origin + R.apply(cup - fit.origin)
-    radial = points - fit.origin
-    tangents = np.cross(a, radial)  # right-handed about the axis: the opening direction
-    return points, tangents / np.linalg.norm(tangents, axis=1, keepdims=True), remaining <= np.deg2rad(config.chunk_deg)
+    return points, opening_direction(fit, points), remaining <= np.deg2rad(config.chunk_deg)
+
+
+def opening_direction(fit: FittedMotion, points: np.ndarray) -> np.ndarray:
+    """Unit directions (N, 3) in which ``points`` move as the fitted part opens."""
+    a = fit.direction / np.linalg.norm(fit.direction)
+    if fit.type == "prismatic":
+        return np.tile(a, (len(points), 1))
+    tangents = np.cross(a, points - fit.origin)  # right-handed about the axis: the opening direction
+    return tangents / np.linalg.norm(tangents, axis=1, keepdims=True)

@@ -32,6 +32,16 @@ def test_the_informed_opening_follows_a_fridge_door_to_its_limit_and_closes_it_a
     assert part["errors"]["angle_deg"] < 1.0 and "informed" in part["actions"][-1]
 
 
+def test_a_dishwasher_door_is_held_as_far_as_the_arm_reaches_then_its_weight_opens_it_further(tmp_path):
+    # The door's face turns to the floor: the Fetch holds it against the face to about 67 degrees, then
+    # the arm goes limp on the sealed cup and the door's weight takes it on to where its spring holds it.
+    report = interact(ObjectSource(category="dishwasher", seed=0), tmp_path, replay=False, quiet=True, oracle=True)
+    part = report["parts"][0]
+    assert "weight opened it further" in part["actions"][-1]["informed"]
+    assert part["opened_fraction"] > 0.8 and part["opened_fraction"] > part["opened_fraction_first_pull"] + 0.5
+    assert part["restored"] and part["type_correct"] and part["errors"]["angle_deg"] < 1.0
+
+
 def test_a_trash_can_lid_is_reached_round_the_object_and_lifted(tmp_path):
     # The rule's best points lie at the lid's far corners, across the bin from where the robot ends
     # its scan: the straight drive there runs through the bin, and a face turned up gives no side to stand on.

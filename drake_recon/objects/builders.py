@@ -126,8 +126,10 @@ def side_door(name: str, y: tuple[float, float], z: tuple[float, float], front_x
 
 
 # Of the closed door's weight torque per radian: at 0.9 a door let go above 60 degrees swung
-# back shut (and the loop's scan of the opened state saw it closed); at 0.8 it rests near 65.
-BOTTOM_DOOR_SPRING = 0.8
+# back shut (and the loop's scan of the opened state saw it closed); at 0.8 it rests near 64, and
+# at 0.72 near 78 (sin t = 0.72 t): past the 61-70 degrees to which the Fetch can hold its face,
+# so the informed opening's limp arm lets the weight take it on (bench robot: 0.68-0.75 -> 0.87-0.97).
+BOTTOM_DOOR_SPRING = 0.72
 
 
 def bottom_door(name: str, y: tuple[float, float], z: tuple[float, float], front_x: float,
@@ -137,8 +139,9 @@ def bottom_door(name: str, y: tuple[float, float], z: tuple[float, float], front
     The hinge runs along the panel's front-bottom edge, so the panel's weight sits behind it
     and holds the closed door shut, as a latch would; once open, a spring balances most of
     the door's weight, as in a real dishwasher or oven, so it does not drop: left a little
-    open it closes, left further open it settles at about 65 degrees (where the weight,
-    growing as the sine, meets the spring, growing with the angle) and stays for the scan.
+    open (under 10 to 15 degrees) it closes, left further open it settles at about 78 degrees
+    (where the weight, growing as the sine, meets the spring, growing with the angle) or on
+    its stop, and stays for the scan.
     """
     oy0, oy1, oz0, oz1 = _margins(overlay)
     y0, y1 = y[0] - oy0, y[1] + oy1
