@@ -26,6 +26,8 @@ MIN_POINTS = 200  # a fused scan with fewer valid points is reported as empty
 SIDE_NEIGHBOURS = 16  # dome points per scan point checked for a view from the point's side
 SAME_SIDE = 0.2  # cosine between a point's normal and a dome view direction: that view saw this face
 SAME_FACE = 0.004  # m; a dome point this close lies on the same face (the thinnest wall is 8 mm)
+HIDDEN_PIXEL = 8  # C0's depth buffer for hidden_at_rest: 8 x 8 camera pixels a cell (8,192 points leave finer cells empty)
+HIDDEN_MARGIN = 0.02  # m behind C0's surface on the line of sight: hidden at rest
 
 
 @dc.dataclass
@@ -137,6 +139,39 @@ class Scanner:
         (fx, cx), (fy, cy) = self._K
         p_C = np.column_stack([(u - cx) * z / fx, (v - cy) * z / fy, z])
         return p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
+
+    def hidden_at_rest(self, points: np.ndarray, c0: Scan, margin: float = HIDDEN_MARGIN) -> np.ndarray:
+        """Points that C0's own surface hid from every one of C0's cameras that had a surface on their
+        line of sight: what opening a part revealed (an interior, a drawer behind a door), which C0 has
+        no counterpart for. Judged per camera on a coarse depth buffer of C0's points (C0 is sparse),
+        each cell's margin widened by how obliquely the camera saw its nearest face: across a cell, a
+        face seen at a grazing angle spans decimetres of depth (with a fixed margin, 40 % of the static
+        faces an opened scan saw passed for hidden)."""
+        (fx, cx), (fy, cy) = self._K / HIDDEN_PIXEL
+        w, h = int(2 * cx) + 1, int(2 * cy) + 1
+        votes = np.zeros((2, len(points)), int)  # views that hid the point, views that saw it
+        for X_WC in c0.camera_poses:
+            def pixels(p):
+                p_C = (p - X_WC[:3, 3]) @ X_WC[:3, :3]
+                z = p_C[:, 2]
+                u = np.floor(p_C[:, 0] / np.maximum(z, 1e-6) * fx + cx).astype(int)
+                v = np.floor(p_C[:, 1] / np.maximum(z, 1e-6) * fy + cy).astype(int)
+                ok = (z > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+                return np.where(ok, v * w + u, -1), z
+            k0, z0 = pixels(c0.points)
+            ray = c0.points - X_WC[:3, 3]
+            cos = np.abs(np.einsum("ij,ij->i", ray, c0.normals)) / np.linalg.norm(ray, axis=1)
+            slack = margin + z0 / fx * np.tan(np.arccos(np.clip(cos, np.cos(np.deg2rad(85.0)), 1.0)))
+            nearest, allowed = np.full(w * h, np.inf), np.zeros(w * h)
+            order = np.argsort(-z0)[k0[np.argsort(-z0)] >= 0]  # the nearest point of a cell written last
+            nearest[k0[order]], allowed[k0[order]] = z0[order], slack[order]
+            k, z = pixels(points)
+            cell = np.maximum(k, 0)
+            seen = (k >= 0) & np.isfinite(nearest[cell])
+            behind = z > nearest[cell] + allowed[cell]
+            votes[0] += seen & behind
+            votes[1] += seen & ~behind
+        return (votes[0] > 0) & (votes[1] == 0)
 
     # --- the paper's three views --------------------------------------------------------
     def front_view(self) -> np.ndarray:

@@ -40,6 +40,7 @@ REGISTER_ROUNDS = 2  # the scan-to-C0 registration of an opened state, restarted
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
 FOLLOW_NO_FURTHER = "the robot can follow the fitted motion no further"
+OUT_OF_REACH = "from where the base truly stands the arm cannot reach the pre-contact pose"
 LIMP_DAMPING = 5.0  # N s/m at the cup of a limp arm: the impedance's 40 slowed a door settling on its spring to a 1.3 s time constant
 
 
@@ -259,11 +260,17 @@ class Executive:
 
     def reach_action(self, point: np.ndarray, approach: np.ndarray, path_check, c0: Scan | None) -> str | None:
         """Drive to a base pose for the action, localise against C0 there, and bring the cup to
-        its pre-contact pose from where the base truly is; returns why it could not, or None."""
-        q_pre = self.place_and_reach(point, approach, path_check, None if c0 is None else c0.points.mean(0))
-        if q_pre is None:
-            return "no base pose reaches the approach and the pull"
-        return self.reach_from(q_pre, point, approach, c0)
+        its pre-contact pose from where the base truly is; returns why it could not, or None. Where
+        the base ended too far off its plan, the pose is planned again from the corrected belief
+        (a short drive, with an error of its own) once."""
+        for _ in range(2):
+            q_pre = self.place_and_reach(point, approach, path_check, None if c0 is None else c0.points.mean(0))
+            if q_pre is None:
+                return "no base pose reaches the approach and the pull"
+            why = self.reach_from(q_pre, point, approach, c0)
+            if why != OUT_OF_REACH or c0 is None:
+                return why
+        return why
 
     def reach_from(self, q_pre: np.ndarray, point: np.ndarray, approach: np.ndarray, c_ref: Scan | None,
                    fold: bool = True) -> str | None:
@@ -290,7 +297,7 @@ class Executive:
         if q_fixed is None:
             q_fixed = self.scene.solve_ik(pre, -d, seed, fix_base=True, q_nominal=seed, angle_tol_deg=10.0)
         if q_fixed is None:
-            return "from where the base truly stands the arm cannot reach the pre-contact pose"
+            return OUT_OF_REACH
         # Come in along the approach axis from farther out, so the arm does not sweep over the part.
         q_out = self.scene.solve_ik(pre + APPROACH_OUT * d, -d, q_fixed, fix_base=True, q_nominal=q_fixed)
         if q_out is not None and not self.move_to(q_out):
@@ -402,7 +409,7 @@ class Executive:
             raise InputError("no collision-free way back to the first viewpoint for the scan of the opened state")
         self.localise(c0, moved)
         scan = self.scan_object(n_points, look=False)
-        source, target = _unmoved(scan.points, moved), _unmoved(c0.points, moved)
+        source, target = self._comparable(scan.points, c0, moved), _unmoved(c0.points, moved)
         T = np.eye(4)
         for _ in range(REGISTER_ROUNDS):  # ICP from a start several cm off stops short; restarting from its result goes on
             step = register(source @ T[:3, :3].T + T[:3, 3], target)
@@ -434,6 +441,16 @@ class Executive:
                 return "no way back behind the part"
         return self.reach_from(q_back, point, approach, c_ref, fold=False)
 
+    def _comparable(self, points: np.ndarray, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None) -> np.ndarray:
+        """Of a view or scan taken after a part moved, the points C0 has a counterpart for: neither on
+        the moved part (``moved``) nor revealed by it (hidden at rest). A drawer behind an open door,
+        3 cm behind the front C0 saw, pulled the scan 6 to 11 cm toward it."""
+        if moved is None:
+            return points
+        keep = ~moved(points)
+        keep[keep] = ~self.scanner.hidden_at_rest(points[keep], c0)
+        return points[keep]
+
     def scan_object(self, n_points: int | None = None, look: bool = True) -> Scan:
         """The paper's three-view scan with the head camera: from where the robot stands, then
         from the two front sides of the box it estimates; later views are registered to the first."""
@@ -456,7 +473,7 @@ class Executive:
     def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief."""
         view = self.capture()
-        T = register(_unmoved(view.points, moved), _unmoved(c0.points, moved))  # believed frame -> C0's frame
+        T = register(self._comparable(view.points, c0, moved), _unmoved(c0.points, moved))  # believed frame -> C0's frame
         self.E = self.E @ np.linalg.inv(T)
         self.q_ref[self.base] = _moved_base(T, self.q_ref[self.base])
 

@@ -120,3 +120,16 @@ def test_scenario_loads_from_yaml_with_drake_config_structs(tmp_path, object_dir
     np.testing.assert_allclose(world.X_WO[:3, 3], [0.5, 0, 0])
     image = world.diagram.GetOutputPort("depth_image").Eval(world.diagram.CreateDefaultContext())
     assert (image.width(), image.height()) == (320, 240)
+
+
+def test_what_an_opening_revealed_is_hidden_at_rest(scanner_of):
+    # The points an opened scan may not be registered on: those C0's own surface hid from its cameras.
+    scanner = scanner_of("storage", 2)
+    c0, _ = scan_with(scanner, {})
+    c1, _ = scan_with(scanner, {"door_0": 1.0}, seed=1)
+    hidden = scanner.hidden_at_rest(c1.points, c0)
+    door = c1.part_ids == c1.part_names.index("door_0")
+    assert hidden[c1.interior].mean() > 0.4  # the compartment behind the door (0.52)
+    assert hidden[~c1.interior & ~door].mean() < 0.15  # the front frame, sides and top C0 saw (0.04)
+    assert not hidden[door].any()  # the door swung open stands in front of what C0 saw
+    assert scanner.hidden_at_rest(c0.points, c0).mean() < 0.03  # faces behind a handle (0.01)
