@@ -318,7 +318,7 @@ def _open_further(exe: Executive, world: World, fit: FittedMotion, rec, cup_axis
         if why or last:
             exe.hold_still(exe.opening.hold_s, cup_axis)  # the part comes to rest before the cup lets go
             if why == FOLLOW_NO_FURTHER and opening_direction(fit, exe.cup()[0][None])[0, 2] < -exe.opening.fall_descent:
-                exe.yield_to_part(exe.opening.fall_s, rec)
+                exe.yield_to_part(exe.opening.fall_s, rec, fit)
                 return f"{why}; the arm went limp and the part's weight opened it further"
             return why or "opened fully"
         fit = fit_motion(np.asarray(rec.cup_path[TRIM_START:]), exe.scale_norm)

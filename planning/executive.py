@@ -28,6 +28,7 @@ from drake_recon.world import World
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan, Scanner, View
 from planning.control import RobotCommand
+from planning.motion_fit import FittedMotion
 from planning.opening import OpeningConfig
 from planning.scene import JointPath, PlanningScene
 
@@ -42,6 +43,7 @@ APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the app
 FOLLOW_NO_FURTHER = "the robot can follow the fitted motion no further"
 OUT_OF_REACH = "from where the base truly stands the arm cannot reach the pre-contact pose"
 LIMP_DAMPING = 5.0  # N s/m at the cup of a limp arm: the impedance's 40 slowed a door settling on its spring to a 1.3 s time constant
+LIMP_HOLD = 500.0  # N/m: a limp arm stays stiff across the part's motion
 
 
 @dc.dataclass
@@ -632,16 +634,24 @@ class Executive:
                        k_across=self.config.k_along, f_max=self.config.f_max)
             self._step()
 
-    def yield_to_part(self, duration: float, rec: PullRecord) -> None:
-        """Keep the seal and let the arm go limp (gravity-compensated, damped, no stiffness) for ``duration``:
-        the held part's own weight carries the cup on along its path, which goes on being recorded. The
-        arm's reach binds a cup held against the face; a point cup that may tilt on it goes further."""
+    def yield_to_part(self, duration: float, rec: PullRecord, fit: FittedMotion) -> None:
+        """Keep the seal and let the arm go limp (gravity-compensated, damped) along the part's fitted
+        motion for ``duration``, stiff across it: the held part's own weight carries the cup on along its
+        path, which goes on being recorded. The arm's reach binds a cup held against the face; a point cup
+        that may tilt on it goes further. Limp every way, the gripper drifted 20 cm along a door's hinge."""
+        a = fit.direction / np.linalg.norm(fit.direction)
+        start = self.cup()[0]
         t0 = self.now()
         while self.now() - t0 < duration:
             p, axis = self.cup()
             self.record(rec)
-            self._send(self.q_ref, np.zeros(self.n), cup_target=p, pull_dir=-axis, cup_axis=axis, k_along=0.0, k_across=0.0,
-                       d_task=LIMP_DAMPING, f_max=self.config.f_max)
+            along = np.dot(p - start, a) * a
+            if fit.type == "revolute":  # free in the plane the part turns in; the cup axis kept in it
+                target, k, axis = p - along, dict(k_along=LIMP_HOLD, k_across=0.0), axis - np.dot(axis, a) * a
+            else:  # free along the line
+                target, k = start + along, dict(k_along=0.0, k_across=LIMP_HOLD)
+            self._send(self.q_ref, np.zeros(self.n), cup_target=target, pull_dir=a, cup_axis=axis / np.linalg.norm(axis),
+                       d_task=LIMP_DAMPING, f_max=self.config.f_max, **k)
             self._step()
 
     def _track(self, points: np.ndarray, tangents: np.ndarray, plan: list, rec: PullRecord, cup_axis: np.ndarray | None) -> str:
