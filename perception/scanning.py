@@ -163,7 +163,8 @@ class Scanner:
             cos = np.abs(np.einsum("ij,ij->i", ray, c0.normals)) / np.linalg.norm(ray, axis=1)
             slack = margin + z0 / fx * np.tan(np.arccos(np.clip(cos, np.cos(np.deg2rad(85.0)), 1.0)))
             nearest, allowed = np.full(w * h, np.inf), np.zeros(w * h)
-            order = np.argsort(-z0)[k0[np.argsort(-z0)] >= 0]  # the nearest point of a cell written last
+            order = np.argsort(-z0)  # the nearest point of a cell is written last
+            order = order[k0[order] >= 0]
             nearest[k0[order]], allowed[k0[order]] = z0[order], slack[order]
             k, z = pixels(points)
             cell = np.maximum(k, 0)

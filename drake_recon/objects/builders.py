@@ -128,7 +128,7 @@ def side_door(name: str, y: tuple[float, float], z: tuple[float, float], front_x
 # Of the closed door's weight torque per radian: at 0.9 a door let go above 60 degrees swung
 # back shut (and the loop's scan of the opened state saw it closed); at 0.8 it rests near 64, and
 # at 0.72 near 78 (sin t = 0.72 t): past the 61-70 degrees to which the Fetch can hold its face,
-# so the informed opening's limp arm lets the weight take it on (bench robot: 0.68-0.75 -> 0.87-0.97).
+# so the informed opening's limp arm lets the weight take it on (bench robot: 0.68-0.75 -> 0.86-0.97).
 BOTTOM_DOOR_SPRING = 0.72
 
 
