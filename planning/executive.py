@@ -42,7 +42,7 @@ BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or f
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
 FOLLOW_NO_FURTHER = "the robot can follow the fitted motion no further"
 OUT_OF_REACH = "from where the base truly stands the arm cannot reach the pre-contact pose"
-LIMP_DAMPING = 5.0  # N s/m at the cup of a limp arm: the impedance's 40 slowed a door settling on its spring to a 1.3 s time constant
+LIMP_DAMPING = 5.0  # N s/m at the cup of a limp arm: at the impedance's 40 a door settling on its spring still crept on after 4 s
 LIMP_HOLD = 500.0  # N/m: a limp arm stays stiff across the part's motion
 
 
