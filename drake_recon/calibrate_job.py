@@ -42,9 +42,7 @@ def robot_states(job: tuple[str, int, str]) -> list[tuple[np.ndarray, np.ndarray
     object_dir, gt = ObjectSource(category=category, seed=seed).materialise(Path(work) / f"{category}_{seed}")
     free_world = build_world(Scenario(object_dir=str(object_dir)))
     free = Scanner(free_world)
-    scenario = Scenario(object_dir=str(object_dir))
-    scenario.robot.enabled = True
-    world = build_world(scenario)
+    world = build_world(Scenario.with_robot(object_dir))
     rng = np.random.default_rng([CATEGORIES.index(category), seed, 11])
     c0 = Executive(world, PlanningScene(world), Scanner(world, dome=free.prepare_ground_truth()), rng).scan_object()
     T_NS = scan_frame(c0.points)  # as the loop normalises it

@@ -27,7 +27,7 @@ from drake_recon.errors import InputError
 from drake_recon.pictures import interactability_picture
 from drake_recon.objects.ground_truth import GroundTruth, PartTruth
 from drake_recon.objects.source import ObjectSource
-from drake_recon.world import Scenario, World, build_world
+from drake_recon.world import LOOP_TIME_STEP, Scenario, World, build_world
 from perception.action_selection import SelectionConfig, best_candidate, should_stop
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
@@ -146,10 +146,7 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
     # Ground-truth interior flags need the visibility dome, which only a free camera can fly.
     dome = Scanner(build_world(Scenario(object_dir=str(object_dir)))).prepare_ground_truth()
 
-    scenario = Scenario(object_dir=str(object_dir))
-    scenario.robot.enabled = True
-    scenario.robot.suction.model = cup
-    scenario.plant.time_step = 2e-3
+    scenario = Scenario.with_robot(object_dir, cup, LOOP_TIME_STEP)
     meshcat = None
     if replay:
         from pydrake.geometry import Meshcat

@@ -42,9 +42,7 @@ def reach(source: ObjectSource, out: Path, points_per_part: int = 2, sweep: bool
     scanner = Scanner(build_world(Scenario(object_dir=str(object_dir))))
     scanner.prepare_ground_truth()
     scan = scanner.scan(scanner.world.diagram.CreateDefaultContext(), np.random.default_rng(0))
-    scenario = Scenario(object_dir=str(object_dir))
-    scenario.robot.enabled = True
-    world = build_world(scenario)
+    world = build_world(Scenario.with_robot(object_dir))
     scene = PlanningScene(world)
     q_seed = world.diagram.GetOutputPort("robot_state").Eval(world.diagram.CreateDefaultContext())[: scene.n].copy()
     study = Reachability(scene, config)

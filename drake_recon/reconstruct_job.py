@@ -31,7 +31,7 @@ from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.objects.source import DEMO_OBJECT, ObjectSource
 from drake_recon.pictures import mesh_error_picture, model_picture, scan_picture
 from drake_recon.reconstruction import Loop, LoopState, ModelFiles, OraclePerception, PartModel, Perception, ReconstructConfig, cloud_of
-from drake_recon.world import Scenario, build_world
+from drake_recon.world import LOOP_TIME_STEP, Scenario, build_world
 from perception.action_selection import SelectionConfig
 from perception.cloud_update import Cloud
 from perception.completion_net import CompletionNet, complete_part
@@ -67,10 +67,7 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
     perception = OraclePerception(truth) if oracle else networks
     clock("setup", t0)
 
-    scenario = Scenario(object_dir=str(object_dir))
-    scenario.robot.enabled = True
-    scenario.robot.suction.model = config.cup
-    scenario.plant.time_step = 2e-3
+    scenario = Scenario.with_robot(object_dir, config.cup, LOOP_TIME_STEP)
     meshcat = None
     if config.replay:
         from pydrake.geometry import Meshcat

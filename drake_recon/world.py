@@ -32,6 +32,9 @@ from drake_recon.objects.ground_truth import GroundTruth
 RENDERER = "vtk"
 
 
+LOOP_TIME_STEP = 2e-3  # s: the loops' plant step (DESIGN.md section 8: the accuracy of 1 ms at about half the cost)
+
+
 @dc.dataclass
 class Scenario:
     plant: MultibodyPlantConfig = dc.field(
@@ -45,6 +48,17 @@ class Scenario:
     @staticmethod
     def load(path: "str | Path", **overrides) -> "Scenario":
         return dc.replace(yaml_load_typed(schema=Scenario, filename=str(path)), **overrides)
+
+    @staticmethod
+    def with_robot(object_dir: "str | Path", cup: str | None = None, time_step: float | None = None) -> "Scenario":
+        """The object's world with the Fetch in it; ``cup`` and ``time_step`` override the defaults."""
+        scenario = Scenario(object_dir=str(object_dir))
+        scenario.robot.enabled = True
+        if cup is not None:
+            scenario.robot.suction.model = cup
+        if time_step is not None:
+            scenario.plant.time_step = time_step
+        return scenario
 
 
 @dc.dataclass

@@ -139,9 +139,9 @@ def bottom_door(name: str, y: tuple[float, float], z: tuple[float, float], front
     The hinge runs along the panel's front-bottom edge, so the panel's weight sits behind it
     and holds the closed door shut, as a latch would; once open, a spring balances most of
     the door's weight, as in a real dishwasher or oven, so it does not drop: left a little
-    open (under 10 to 15 degrees) it closes, left further open it settles at about 78 degrees
-    (where the weight, growing as the sine, meets the spring, growing with the angle) or on
-    its stop, and stays for the scan.
+    open it closes, left further open it settles at about 78 degrees (where the weight,
+    growing as the sine, meets the spring, growing with the angle) or on its stop, and stays
+    for the scan.
     """
     oy0, oy1, oz0, oz1 = _margins(overlay)
     y0, y1 = y[0] - oy0, y[1] + oy1
