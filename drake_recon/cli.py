@@ -129,7 +129,8 @@ def cmd_train(args) -> None:
 
         train(TrainConfig(data=data, out=args.out or str(MODELS_DIR / "interaction.pt"), epochs_critic=args.epochs_critic,
                           epochs_joint=args.epochs_joint, batch=args.batch or 8, labels=args.labels,
-                          interactability_target=args.map_target, seed=args.seed), quiet=args.quiet)
+                          interactability_target=args.map_target, seed=args.seed, init=args.init or "",
+                          **_given(args, "lr")), quiet=args.quiet)
     elif args.kind == "segmentation":
         from perception.train_segmentation import SegTrainConfig, train
 
@@ -249,6 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--labels", choices=("rule", "where2act"), default="rule", help="label source (where2act: the baseline)")
     g.add_argument("--map-target", choices=("labels", "critic"), default="labels",
                    help="the interactability map's target with rule labels: the best labelled pull, or the critic's mean (the paper's)")
+    g.add_argument("--init", help="weights to fine-tune from (what their net lacks of the current config starts at zero)")
+    g.add_argument("--lr", type=float, help="peak learning rate (default 2e-3; phase 2 at half)")
     g = p.add_argument_group("segmentation")
     g.add_argument("--variant", choices=("full", "wo_motion", "baseline"), default="full",
                    help="the paper's network or one of its two ablations")

@@ -154,10 +154,19 @@ class PointBackbone(nn.Module):
             levels.append((xyz, f))
         return levels
 
-    def forward(self, xyz: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+    @property
+    def global_channels(self) -> int:
+        return self.config.width * 2 ** (len(self.config.strides) - 1)
+
+    def features_and_global(self, xyz: torch.Tensor, feats: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-point features (B, N, out_channels) and the coarsest stage's max over its points (B, global_channels)."""
         levels = self.encode(xyz, feats)
         x_c, f_c = levels[-1]
+        g = f_c.amax(1)
         for up, (x_f, f_f) in zip(self.ups, reversed(levels[:-1])):
             f_c = up(x_f, x_c, f_f, f_c)
             x_c = x_f
-        return self.head(f_c)
+        return self.head(f_c), g
+
+    def forward(self, xyz: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+        return self.features_and_global(xyz, feats)[0]

@@ -26,6 +26,9 @@ class InteractionNetConfig:
     backbone: BackboneConfig = BackboneConfig()
     critic_width: int = 64
     head_width: int = 256
+    # The whole object's feature added to every point's: a trash can's lid and a cabinet's fixed top are
+    # the same flat face locally, and without it the map was 0.00 on every lid, training objects too.
+    global_context: bool = True
 
 
 class InteractionNet(nn.Module):
@@ -37,6 +40,10 @@ class InteractionNet(nn.Module):
         self.critic = nn.Sequential(mlp([c + 3, config.critic_width]), nn.Linear(config.critic_width, 1))
         self.actor = nn.Sequential(mlp([c, config.head_width, config.head_width]), nn.Linear(config.head_width, 3))
         self.interactability = nn.Sequential(mlp([c, config.head_width]), nn.Linear(config.head_width, 1))
+        self.context = nn.Linear(self.backbone.global_channels, c) if config.global_context else None
+        if self.context is not None:  # starts as the net without it, so weights trained without it warm-start it
+            nn.init.zeros_(self.context.weight)
+            nn.init.zeros_(self.context.bias)
         # Most pulls score 0 (static body, no seal): start the critic and the map there, not at 0.5.
         for head in (self.critic, self.interactability):
             nn.init.constant_(head[-1].bias, -3.0)
@@ -44,7 +51,8 @@ class InteractionNet(nn.Module):
     def features(self, xyz: torch.Tensor, normals: torch.Tensor) -> torch.Tensor:
         """(B, N, 3) normalised points and normals -> (B, N, C)."""
         centred = xyz - 0.5
-        return self.backbone(centred, torch.cat([centred, normals], -1))
+        f, g = self.backbone.features_and_global(centred, torch.cat([centred, normals], -1))
+        return f if self.context is None else f + self.context(g).unsqueeze(1)
 
     def score(self, feats: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
         """Critic: (B, N, C) features and (B, N, K, 3) directions -> (B, N, K) in [0, 1]."""
@@ -85,8 +93,8 @@ class InteractionNet(nn.Module):
     def load(path: Path) -> "InteractionNet":
         blob = load_weights(path, "drake-recon train interaction")
         cfg = blob["config"]
-        net = InteractionNet(InteractionNetConfig(backbone=backbone_config(cfg["backbone"]),
-                                                  critic_width=cfg["critic_width"], head_width=cfg["head_width"]))
+        net = InteractionNet(InteractionNetConfig(backbone=backbone_config(cfg["backbone"]), critic_width=cfg["critic_width"],
+                                                  head_width=cfg["head_width"], global_context=cfg.get("global_context", False)))
         net.load_state_dict(blob["state"])
         net.card = blob.get("card", {})
         return net.eval()

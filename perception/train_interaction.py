@@ -57,6 +57,10 @@ class TrainConfig:
     interactability_target: str = "labels"  # or "critic" (the paper's); sparse Where2Act labels always use "critic"
     seed: int = 0
     threads: int = 2
+    init: str = ""  # weights to start from (a fine-tune); their net gains what the current config adds, at zero
+    # Each state of these categories drawn this many times an epoch: a trash can's lid is the only part that
+    # faces up, and one state in 28 taught no lid against every other object's fixed top.
+    oversample: tuple = (("trashcan", 4),)
 
 
 @dc.dataclass
@@ -198,6 +202,16 @@ def calibrate_T_a(maps: list[np.ndarray], live: list[bool]) -> tuple[float, floa
     return float(T_A_GRID[best]), scores[best]
 
 
+def warm_start(path: str) -> InteractionNet:
+    """A net of the current config holding the weights at ``path``; what they lack (the global context) starts at zero."""
+    old = InteractionNet.load(Path(path))
+    net = InteractionNet(dc.replace(old.config, global_context=InteractionNetConfig().global_context))
+    missing, unexpected = net.load_state_dict(old.state_dict(), strict=False)
+    if unexpected or any(not k.startswith("context.") for k in missing):
+        raise InputError(f"{path} holds another network than the interaction network's config")
+    return net
+
+
 def train(config: TrainConfig, quiet: bool = False) -> dict:
     torch.manual_seed(config.seed)
     torch.set_num_threads(config.threads)
@@ -207,7 +221,9 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
     va = load_states(val_files, "rule") if val_files else None  # judged by the rule either way, so the two compare
     say = (lambda *_: None) if quiet else (lambda m: print(f"[train] {m}", file=sys.stderr, flush=True))
     say(f"{len(tr)} training states from {len(train_files)} objects, {len(va) if va else 0} validation states")
-    net = InteractionNet(InteractionNetConfig())
+    net = warm_start(config.init) if config.init else InteractionNet(InteractionNetConfig())
+    draws = np.concatenate([np.full(len(np.load(f)["xyz"]), dict(config.oversample).get(f.stem.rsplit("_", 1)[0], 1))
+                            for f in train_files])
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     out = Path(config.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -223,9 +239,9 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
         for phase, epochs, lr in phases:
             for group in opt.param_groups:  # a full restart of the rate in phase 2 undid the critic's progress
                 group["lr"] = group["initial_lr"] = lr
-            decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs * math.ceil(len(tr) / config.batch), 1))
+            decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(epochs * math.ceil(draws.sum() / config.batch), 1))
             for epoch in range(epochs):
-                order = rng.permutation(len(tr))
+                order = rng.permutation(np.repeat(np.arange(len(tr)), draws))
                 bar = tqdm(range(0, len(order), config.batch), desc=f"{phase} {epoch + 1}/{epochs}", unit="batch",
                            file=sys.stderr, disable=quiet)
                 for s in bar:
@@ -258,7 +274,9 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
          "labels": "the paper's rule with the cup's sealability" if config.labels == "rule" else
                    "Where2Act-style: executed pulls of a free-floating cup in Drake, success 0/1",
          "command": f"drake-recon train interaction --data {config.data} --labels {config.labels} --out {shown(out)} "
-                    f"--epochs-critic {config.epochs_critic} --epochs-joint {config.epochs_joint}",
+                    f"--epochs-critic {config.epochs_critic} --epochs-joint {config.epochs_joint}"
+                    + (f" --init {shown(Path(config.init))} --lr {config.lr:g}" if config.init else ""),
+         "oversampled": ", ".join(f"{c} x{k}" for c, k in config.oversample) or "none",
          "loss_weights": "critic 1, proposal 1, interactability 50",
          "interactability_target": "the critic's mean around the proposal (the paper's)" if map_target == "critic"
                                    else "the best labelled pull at the point"},

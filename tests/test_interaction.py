@@ -8,10 +8,10 @@ from drake_recon.errors import InputError
 from perception.action_selection import SelectionConfig, best_candidate, should_stop
 from perception.backbone import BackboneConfig, PointBackbone, ball_query
 from perception.interaction_data import InteractionDataConfig, object_states
-from perception.interaction_net import InteractionNet
+from perception.interaction_net import InteractionNet, InteractionNetConfig
 from perception.interaction_rules import cone_directions, raw_scores
 from perception.systems import InteractionSystem, point_cloud
-from perception.train_interaction import TrainConfig, calibrate_T_a, train
+from perception.train_interaction import TrainConfig, calibrate_T_a, train, warm_start
 
 
 def test_cone_directions_stay_in_the_cone_per_point():
@@ -88,6 +88,27 @@ def test_training_writes_weights_log_and_card(tiny_model):
     assert card["metrics"]["termination_correct_calibrated"] >= card["metrics"]["termination_correct"]
 
 
+def test_weights_trained_without_the_global_context_warm_start_it_unchanged(tmp_path, states):
+    torch.manual_seed(0)
+    plain = InteractionNet(InteractionNetConfig(global_context=False))
+    plain.save(tmp_path / "plain.pt", {})
+    net = warm_start(str(tmp_path / "plain.pt"))
+    assert net.config.global_context and not InteractionNet.load(tmp_path / "plain.pt").config.global_context
+    for a, b in zip(plain.predict(states["xyz"][0], states["normals"][0]), net.predict(states["xyz"][0], states["normals"][0])):
+        assert np.allclose(a, b, atol=1e-6)
+    # ... and the context then changes what the net says once it has weights.
+    torch.nn.init.normal_(net.context.weight, std=0.1)
+    assert not np.allclose(plain.predict(states["xyz"][0], states["normals"][0])[0], net.predict(states["xyz"][0], states["normals"][0])[0])
+
+
+def test_an_oversampled_category_is_drawn_that_many_times_an_epoch(tiny_model):
+    root = tiny_model[0].parent
+    train(TrainConfig(data=str(root), out=str(root / "x3.pt"), epochs_critic=1, epochs_joint=0, batch=2, oversample=(("storage", 3),)),
+          quiet=True)
+    steps = {f: sum(1 for _ in open(root / f)) - 1 for f in ("m.csv", "x3.csv")}
+    assert steps["x3.csv"] == 3 * sum(1 for line in open(root / "m.csv") if line.startswith("critic"))
+
+
 def test_the_leaf_system_maps_a_cloud_to_I_and_directions(tiny_model, states):
     net = InteractionNet.load(tiny_model[0])
     system = InteractionSystem(net)
@@ -131,7 +152,7 @@ def test_shipped_weights_load_with_their_card():
     assert m["termination_correct_calibrated"] > 0.8 and m["top_point_good"] > 0.5
     # The loop judges the robot's own scans: the card's T_a from them (drake-recon calibrate interaction) wins.
     assert net.T_a == (m["T_a_robot"], "calibrated on the robot's scans of held-out training objects (model card)")
-    assert m["termination_correct_robot"] > m["termination_correct_robot_at_free_camera_T_a"]
+    assert m["termination_correct_robot"] >= m["termination_correct_robot_at_free_camera_T_a"]  # equal where both pick one T_a
     assert (MODELS_DIR / "interaction.md").is_file()
 
 
