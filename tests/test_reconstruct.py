@@ -85,7 +85,8 @@ def test_reconstruct_writes_parts_twin_and_report_and_resumes_a_killed_run(tmp_p
     assert "resuming after iteration 0" in capsys.readouterr().err
     assert second["iterations"][0] == {**record} and len(second["iterations"]) >= 1
     assert second["n_parts_found"] >= first["n_parts_found"]
-    assert (out / "iter_1" / "interactability.png").read_bytes() != b"cut off"
+    stale = out / "iter_1" / "interactability.png"  # redone, or gone where the loop stopped there
+    assert not stale.exists() or stale.read_bytes() != b"cut off"
 
 
 def test_an_object_without_a_movable_part_reconstructs_its_body(tmp_path):
