@@ -80,10 +80,11 @@ class PlanningScene:
 
     # --- state sync -----------------------------------------------------------------------
     def sync(self, object_q: dict[str, float], q_robot: np.ndarray) -> None:
-        """Put the object's joints where the world has them and the robot at ``q_robot``."""
+        """Put the object's joints at ``object_q`` (by part name; every other part closed: a part the
+        planner was told of once stays open no longer than it is told) and the robot at ``q_robot``."""
         q = self.plant.GetPositions(self.plant_context)
-        for name, value in object_q.items():
-            q[self.plant.GetJointByName(self.world.gt.part(name).joint.name, self.object_instance).position_start()] = value
+        for part in self.world.gt.moving_parts:
+            q[self.plant.GetJointByName(part.joint.name, self.object_instance).position_start()] = object_q.get(part.name, part.joint.lower)
         q[self.robot_start:self.robot_start + self.n] = q_robot
         # The simulator's joint limits are compliant: a closed part rests a hair past its limit,
         # which the planner's hard bounds would call infeasible.

@@ -84,3 +84,14 @@ def test_registration_refuses_a_pose_jump_odometry_cannot_make(scanner_of):
     turned = _planar(np.array([0.0, 0.0, np.deg2rad(25.0)]))
     T = register(scan.points @ turned[:3, :3].T, scan.points, max_distance=0.6)  # wide enough to find the turn
     assert np.allclose(T, np.eye(4))
+
+
+def test_the_planner_closes_a_part_it_is_no_longer_told_is_open(robot_world):
+    scene = PlanningScene(robot_world)
+    q0 = robot_world.diagram.GetOutputPort("robot_state").Eval(robot_world.new_context())[:scene.n].copy()
+    door = robot_world.gt.moving_parts[0]
+    joint = scene.plant.GetJointByName(door.joint.name, scene.object_instance)
+    scene.sync({door.name: door.joint.lower + 1.0}, q0)
+    assert joint.GetOnePosition(scene.plant_context) == pytest.approx(door.joint.lower + 1.0)
+    scene.sync({}, q0)  # the robot pushed it shut: the planner's belief goes with it
+    assert joint.GetOnePosition(scene.plant_context) == pytest.approx(door.joint.lower)
