@@ -27,7 +27,8 @@ class InteractionNetConfig:
     critic_width: int = 64
     head_width: int = 256
     # The whole object's feature added to every point's: a trash can's lid and a cabinet's fixed top are
-    # the same flat face locally, and without it the map was 0.00 on every lid, training objects too.
+    # the same flat face locally. Without it the map was 0.00 on every lid, training objects too; with it
+    # (and the cans drawn more often in training) it follows the lids' labels, if still under T_a.
     global_context: bool = True
 
 

@@ -59,7 +59,7 @@ class TrainConfig:
     threads: int = 2
     init: str = ""  # weights to start from (a fine-tune); their net gains what the current config adds, at zero
     # Each state of these categories drawn this many times an epoch: a trash can's lid is the only part that
-    # faces up, and one state in 28 taught no lid against every other object's fixed top.
+    # faces up, in 36 of the 1,008 training states, against a fixed top in most of the others.
     oversample: tuple = (("trashcan", 4),)
 
 
@@ -202,6 +202,11 @@ def calibrate_T_a(maps: list[np.ndarray], live: list[bool]) -> tuple[float, floa
     return float(T_A_GRID[best]), scores[best]
 
 
+def _n_states(file: Path) -> int:
+    with np.load(file) as z:
+        return len(z["xyz"])
+
+
 def warm_start(path: str) -> InteractionNet:
     """A net of the current config holding the weights at ``path``; what they lack (the global context) starts at zero."""
     old = InteractionNet.load(Path(path))
@@ -222,8 +227,7 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
     say = (lambda *_: None) if quiet else (lambda m: print(f"[train] {m}", file=sys.stderr, flush=True))
     say(f"{len(tr)} training states from {len(train_files)} objects, {len(va) if va else 0} validation states")
     net = warm_start(config.init) if config.init else InteractionNet(InteractionNetConfig())
-    draws = np.concatenate([np.full(len(np.load(f)["xyz"]), dict(config.oversample).get(f.stem.rsplit("_", 1)[0], 1))
-                            for f in train_files])
+    draws = np.concatenate([np.full(_n_states(f), dict(config.oversample).get(f.stem.rsplit("_", 1)[0], 1)) for f in train_files])
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     out = Path(config.out)
     out.parent.mkdir(parents=True, exist_ok=True)
