@@ -72,6 +72,7 @@ class States:
     dirs: np.ndarray
     scores: np.ndarray
     weight: np.ndarray
+    category: np.ndarray  # (S,) the object category of each state (from its file's name)
 
     def __len__(self) -> int:
         return len(self.xyz)
@@ -80,9 +81,10 @@ class States:
 def load_states(files: list[Path], labels: str = "rule") -> States:
     parts = [np.load(f) for f in files]
     xyz, normals = (np.concatenate([p[k] for p in parts]) for k in ("xyz", "normals"))
+    category = np.concatenate([np.full(len(p["xyz"]), f.stem.rsplit("_", 1)[0]) for p, f in zip(parts, files)])
     if labels == "rule":
         dirs, scores = (np.concatenate([p[k] for p in parts]) for k in ("dirs", "scores"))
-        return States(xyz, normals, dirs, scores, np.ones(scores.shape, np.float16))
+        return States(xyz, normals, dirs, scores, np.ones(scores.shape, np.float16), category)
     if labels != "where2act":
         raise InputError(f"unknown label source {labels!r}; use 'rule' or 'where2act'")
     if any("w2a_idx" not in p for p in parts):
@@ -97,7 +99,7 @@ def load_states(files: list[Path], labels: str = "rule") -> States:
     dirs[rows, idx.ravel(), 0] = d.reshape(-1, 3)
     scores[rows, idx.ravel(), 0] = ok.ravel()
     weight[rows, idx.ravel(), 0] = 1
-    return States(xyz, normals, dirs, scores, weight)
+    return States(xyz, normals, dirs, scores, weight, category)
 
 
 def rotate_about_vertical(batch: dict, rng: np.random.Generator, max_deg: float) -> dict:
@@ -202,11 +204,6 @@ def calibrate_T_a(maps: list[np.ndarray], live: list[bool]) -> tuple[float, floa
     return float(T_A_GRID[best]), scores[best]
 
 
-def _n_states(file: Path) -> int:
-    with np.load(file) as z:
-        return len(z["xyz"])
-
-
 def warm_start(path: str) -> InteractionNet:
     """A net of the current config holding the weights at ``path``; what they lack (the global context) starts at zero."""
     old = InteractionNet.load(Path(path))
@@ -227,7 +224,7 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
     say = (lambda *_: None) if quiet else (lambda m: print(f"[train] {m}", file=sys.stderr, flush=True))
     say(f"{len(tr)} training states from {len(train_files)} objects, {len(va) if va else 0} validation states")
     net = warm_start(config.init) if config.init else InteractionNet(InteractionNetConfig())
-    draws = np.concatenate([np.full(_n_states(f), dict(config.oversample).get(f.stem.rsplit("_", 1)[0], 1)) for f in train_files])
+    draws = np.array([dict(config.oversample).get(c, 1) for c in tr.category])
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     out = Path(config.out)
     out.parent.mkdir(parents=True, exist_ok=True)
