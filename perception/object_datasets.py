@@ -34,6 +34,12 @@ def generated(category: str, seed: int) -> Iterator[tuple[Path, GroundTruth, Wor
         yield Path(tmp), gt, world, Scanner(world)
 
 
+def object_of(path: Path) -> tuple[str, int]:
+    """The (category, seed) a dataset file is named after (``CATEGORY_SEED.npz``)."""
+    category, seed = path.stem.rsplit("_", 1)
+    return category, int(seed)
+
+
 def _build_one(job) -> str:
     make, category, seed, out, config = job
     target = Path(out) / f"{category}_{seed}.npz"
@@ -67,10 +73,10 @@ def split_files(data: Path, val_share: float, kind: str) -> tuple[list[Path], li
         raise InputError(f"no training data in {data}: run `drake-recon data {kind} --out {data}`")
     by_cat: dict[str, list[Path]] = {}
     for f in files:
-        by_cat.setdefault(f.stem.rsplit("_", 1)[0], []).append(f)
+        by_cat.setdefault(object_of(f)[0], []).append(f)
     train, val = [], []
     for fs in by_cat.values():
-        fs.sort(key=lambda f: int(f.stem.rsplit("_", 1)[1]))
+        fs.sort(key=lambda f: object_of(f)[1])
         n_val = max(1, round(val_share * len(fs))) if len(fs) > 1 else 0
         train += fs[:len(fs) - n_val]
         val += fs[len(fs) - n_val:]

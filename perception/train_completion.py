@@ -27,7 +27,7 @@ from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer, emd
 from perception.completion_data import moving_partial, static_partial
 from perception.completion_net import MOTION_DIM, CompletionNet, CompletionNetConfig, PartFrame
-from perception.object_datasets import split_files
+from perception.object_datasets import object_of, split_files
 from perception.sampling import farthest_point_indices
 from perception.segmentation_data import MotionNoise, noisy_axis
 from perception.weights import model_card, publish, shown
@@ -72,10 +72,10 @@ def object_samples(pairs_file: Path, surfaces_file: Path, rng: np.random.Generat
         d = {k: z[k] for k in z.files}
     with np.load(surfaces_file) as z:
         surfaces, T, names = z["surfaces"], z["T_NW"], [str(n) for n in z["part_names"]]
-    category, seed = pairs_file.stem.rsplit("_", 1)
+    category, seed = object_of(pairs_file)
     noise = MotionNoise()
     out = [CompletionSample(_to_object_frame(T, static_partial(d).points), surfaces[0], np.zeros(MOTION_DIM, np.float32),
-                            category, names[0], int(seed))]
+                            category, names[0], seed)]
     for j, part in enumerate(d["part"]):
         kind, origin, direction, amount = str(d["joint_type"][j]), d["joint_origin"][j], d["joint_direction"][j], float(d["opened"][j])
         if rng is not None:  # the robot's fit: a slightly wrong axis and range
@@ -86,7 +86,7 @@ def object_samples(pairs_file: Path, surfaces_file: Path, rng: np.random.Generat
         R = T[:3, :3] / np.linalg.norm(T[:3, 0])
         m = np.concatenate([[1.0 if kind == "revolute" else 0.0], _to_object_frame(T, origin), R @ direction])
         out.append(CompletionSample(_to_object_frame(T, partial.points), surfaces[int(part)], m.astype(np.float32), category,
-                                    names[int(part)], int(seed)))
+                                    names[int(part)], seed))
     return out
 
 

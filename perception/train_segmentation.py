@@ -29,7 +29,7 @@ from tqdm import tqdm
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
-from perception.object_datasets import split_files
+from perception.object_datasets import object_of, split_files
 from perception.segmentation_data import END_CLASSES, START_CLASSES, MotionNoise, ScanPair, make_pair
 from perception.segmentation_net import SegmentationNet, SegmentationNetConfig
 from perception.weights import model_card, publish, shown
@@ -65,7 +65,7 @@ def load_objects(files: list[Path]) -> list[dict]:
     for f in files:
         with np.load(f) as z:
             d = {k: z[k] for k in z.files}
-        d["category"] = f.stem.rsplit("_", 1)[0]
+        d["category"] = object_of(f)[0]
         objects.append(d)
     return objects
 
