@@ -130,7 +130,7 @@ def cmd_train(args) -> None:
         train(TrainConfig(data=data, out=args.out or str(MODELS_DIR / "interaction.pt"), epochs_critic=args.epochs_critic,
                           epochs_joint=args.epochs_joint, batch=args.batch or 8, labels=args.labels,
                           interactability_target=args.map_target, seed=args.seed, init=args.init or "",
-                          **_given(args, "lr")), quiet=args.quiet)
+                          **_given(args, "lr"), **({"oversample": _draws(args.oversample)} if args.oversample else {})), quiet=args.quiet)
     elif args.kind == "segmentation":
         from perception.train_segmentation import SegTrainConfig, train
 
@@ -152,6 +152,19 @@ def cmd_calibrate(args) -> None:
 
     with tempfile.TemporaryDirectory(prefix="calibrate_") as work:
         calibrate_interaction([Path(m) for m in args.model], args.per_category, Path(work), quiet=args.quiet)
+
+
+def _draws(pairs: list[str]) -> tuple:
+    """``CATEGORY=K`` words -> the training config's ((category, K), ...)."""
+    from drake_recon.objects.categories import CATEGORIES
+
+    out = []
+    for word in pairs:
+        category, _, k = word.partition("=")
+        if category not in CATEGORIES or not k.isdigit() or int(k) < 1:
+            raise InputError(f"--oversample takes CATEGORY=K with a category of {', '.join(CATEGORIES)} and K >= 1, not {word!r}")
+        out.append((category, int(k)))
+    return tuple(out)
 
 
 def _given(args, *names: str) -> dict:
@@ -252,6 +265,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the interactability map's target with rule labels: the best labelled pull, or the critic's mean (the paper's)")
     g.add_argument("--init", help="weights to fine-tune from (what their net lacks of the current config starts at zero)")
     g.add_argument("--lr", type=float, help="peak learning rate (default 2e-3; phase 2 at half)")
+    g.add_argument("--oversample", nargs="+", metavar="CATEGORY=K",
+                   help="draw each state of CATEGORY K times an epoch (default trashcan=4: the lid is the only part facing up)")
     g = p.add_argument_group("segmentation")
     g.add_argument("--variant", choices=("full", "wo_motion", "baseline"), default="full",
                    help="the paper's network or one of its two ablations")

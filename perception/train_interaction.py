@@ -29,7 +29,7 @@ from tqdm import tqdm
 from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
 from perception.interaction_net import InteractionNet, InteractionNetConfig
-from perception.object_datasets import split_files
+from perception.object_datasets import object_of, split_files
 from perception.weights import model_card, publish, shown
 from perception.interaction_rules import cone_directions
 
@@ -81,7 +81,7 @@ class States:
 def load_states(files: list[Path], labels: str = "rule") -> States:
     parts = [np.load(f) for f in files]
     xyz, normals = (np.concatenate([p[k] for p in parts]) for k in ("xyz", "normals"))
-    category = np.concatenate([np.full(len(p["xyz"]), f.stem.rsplit("_", 1)[0]) for p, f in zip(parts, files)])
+    category = np.concatenate([np.full(len(p["xyz"]), object_of(f)[0]) for p, f in zip(parts, files)])
     if labels == "rule":
         dirs, scores = (np.concatenate([p[k] for p in parts]) for k in ("dirs", "scores"))
         return States(xyz, normals, dirs, scores, np.ones(scores.shape, np.float16), category)
@@ -276,7 +276,8 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
                    "Where2Act-style: executed pulls of a free-floating cup in Drake, success 0/1",
          "command": f"drake-recon train interaction --data {config.data} --labels {config.labels} --out {shown(out)} "
                     f"--epochs-critic {config.epochs_critic} --epochs-joint {config.epochs_joint}"
-                    + (f" --init {shown(Path(config.init))} --lr {config.lr:g}" if config.init else ""),
+                    + (f" --init {shown(Path(config.init))} --lr {config.lr:g}" if config.init else "")
+                    + (" --oversample " + " ".join(f"{c}={k}" for c, k in config.oversample) if config.oversample else ""),
          "oversampled": ", ".join(f"{c} x{k}" for c, k in config.oversample) or "none",
          "loss_weights": "critic 1, proposal 1, interactability 50",
          "interactability_target": "the critic's mean around the proposal (the paper's)" if map_target == "critic"
