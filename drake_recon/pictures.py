@@ -50,24 +50,25 @@ def scan_picture(scan: Scan, out: Path, title: str = "") -> None:
     plt.close(fig)
 
 
-def interactability_picture(points_norm: np.ndarray, I: np.ndarray, point: np.ndarray, direction: np.ndarray, eye: np.ndarray,
-                            out: Path, title: str = "") -> None:
-    """The cloud coloured by interactability, the chosen action drawn as an arrow, from either side of
-    ``eye`` (the first scan view, normalised frame)."""
+def interactability_picture(points_norm: np.ndarray, I: np.ndarray, point: np.ndarray | None, direction: np.ndarray | None,
+                            eye: np.ndarray, out: Path, title: str = "") -> None:
+    """The cloud coloured by interactability, the chosen action (if any) drawn as an arrow, from either
+    side of ``eye`` (the first scan view, normalised frame)."""
     fig = plt.figure(figsize=(12, 6))
     order = np.argsort(I)  # hot points drawn last, on top
     p = points_norm[order]
     for k, daz in enumerate((-35, 35)):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
         sc = ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=I[order], cmap="inferno", vmin=0, vmax=1, s=2, depthshade=False, linewidths=0)
-        ax.quiver(*point, *(0.25 * np.asarray(direction)), color="cyan", linewidth=2.5, arrow_length_ratio=0.25)
-        ax.scatter(*point, color="cyan", s=40)
+        if point is not None:
+            ax.quiver(*point, *(0.25 * np.asarray(direction)), color="cyan", linewidth=2.5, arrow_length_ratio=0.25)
+            ax.scatter(*point, color="cyan", s=40)
         ax.view_init(elev=25, azim=np.degrees(np.arctan2(eye[1] - 0.5, eye[0] - 0.5)) + daz)
         ax.set_box_aspect((1, 1, 1))
         ax.set_xlim(0, 1), ax.set_ylim(0, 1), ax.set_zlim(0, 1)
         ax.set_xlabel("x"), ax.set_ylabel("y"), ax.set_zlabel("z")
     fig.colorbar(sc, ax=fig.axes, shrink=0.6, label="interactability I")
-    fig.suptitle(f"{title}  (arrow: chosen point and pull direction)")
+    fig.suptitle(f"{title}  (arrow: chosen point and pull direction)" if point is not None else title)
     fig.savefig(out, dpi=110)
     plt.close(fig)
 

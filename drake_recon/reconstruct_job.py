@@ -254,6 +254,8 @@ def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartMod
         "E_mo_dir": _mean([r["errors"]["E_mo_dir"] for r in parts if "errors" in r]),
         "E_mo_pos": _mean([r["errors"]["E_mo_pos"] for r in parts if "errors" in r and "E_mo_pos" in r["errors"]]),
         "interior_coverage": truth.interior_coverage([p.mesh for p in state.parts] + [body.mesh]),
+        # Evaluation: how far the views of the opened states sat from the truth once registered to C0.
+        "registration_mm": _mean([e for r in state.iterations for e in r.get("registration_error_mm", [])]),
         "twin_cd": twin_check["twin_cd"],
         "twin": twin_check,
         "mesher": config.mesher,

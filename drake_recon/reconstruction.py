@@ -204,15 +204,19 @@ class Loop:
         pts, nrm = cloud.points[idx], cloud.normals[idx]
         I, D = self.perception.interactability(self.to_norm(pts), nrm)
         n_hot = int(np.count_nonzero(I > self.loop.selection.T_a))
+        eye = self.to_norm(self.c0.camera_poses[0][:3, 3])
         if should_stop(I, self.loop.selection):
-            return None, f"terminated: Count(I > {self.loop.selection.T_a:.2f}) = {n_hot} < {self.loop.selection.T_c}"
+            why = f"terminated: Count(I > {self.loop.selection.T_a:.2f}) = {n_hot} < {self.loop.selection.T_c}"
+            # The map the loop stopped on, for the report: why no (further) part was tried.
+            interactability_picture(self.to_norm(pts), I, None, None, eye, self.out / "final_map.png", f"I{k}, the loop stopped: {why}")
+            return None, why
         i = best_candidate(pts, I, [np.asarray(p) for p in state.failed], self.loop.selection)
         if i is None:
             return None, "no candidate left"
         action = Action(pts[i], D[i] / np.linalg.norm(D[i]), float(I[i]), nrm[i].astype(float))
         iter_dir = self.out / f"iter_{k}"
         iter_dir.mkdir(exist_ok=True)
-        interactability_picture(self.to_norm(pts), I, self.to_norm(pts[i]), action.direction, self.to_norm(self.c0.camera_poses[0][:3, 3]),
+        interactability_picture(self.to_norm(pts), I, self.to_norm(pts[i]), action.direction, eye,
                                 iter_dir / "interactability.png", f"I{k} ({n_hot} points above T_a)")
         np.savez_compressed(iter_dir / "interactability.npz", points=pts, I=I, directions=D)
         return action, f"I = {action.score:.2f}, {n_hot} hot points"
@@ -254,6 +258,7 @@ class Loop:
         C1 = cloud_of(c1)
         self.truth.add_scan(c1)
         c1.save(iter_dir)
+        record["registration_error_mm"] = c1.view_errors_mm.tolist()  # evaluation: each view of C1 against the truth
 
         # Segmentation (loop step 7) on the static cloud and C1, 4,096 points each, with M.
         t0 = time.perf_counter()

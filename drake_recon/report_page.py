@@ -13,7 +13,8 @@ FIGURES = [("A_action", "A_action", "0.41"), ("mIoU_start", "mIoU start", "0.957
            ("E_comp_cd", "E_comp CD (x1e3)", "0.254"), ("E_comp_emd", "E_comp EMD (x1e2)", "1.583"),
            ("E_recon_cd", "E_recon CD (x1e3)", "0.448"), ("E_recon_emd", "E_recon EMD (x1e2)", "0.999"),
            ("cd_floor", "CD floor (x1e3)", "-"), ("E_mo_dir", "E_mo dir (x1e2)", "2.00"), ("E_mo_pos", "E_mo pos (x1e2)", "1.13"),
-           ("interior_coverage", "interior coverage", "-"), ("twin_cd", "twin CD, re-simulated (x1e3)", "-")]
+           ("interior_coverage", "interior coverage", "-"), ("twin_cd", "twin CD, re-simulated (x1e3)", "-"),
+           ("registration_mm", "opened-state views off the truth after registration (mm)", "-")]
 STAGES = ("interactability.png", "segmentation.png", "completion.png", "mesh_error.png")
 
 
@@ -36,6 +37,8 @@ def write_report_page(out: Path, report: dict) -> Path:
         it = out / f"iter_{r['iteration']}"
         what = html.escape(f"iteration {r['iteration']}: {r.get('result', '')} (opened in truth: {r.get('opened_part')})")
         gallery.append(f"<tr><th colspan=4 style='text-align:left'>{what}</th></tr><tr>{''.join(_img(it / s) for s in STAGES)}</tr>")
+    stop_map = (f"<h2>The map the loop stopped on</h2><table><tr>{_img(out / 'final_map.png')}</tr></table>\n"
+                if (out / "final_map.png").is_file() else "")
     page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>drake-recon: {html.escape(report['object'])}</title>
 <style>body{{font-family:sans-serif;max-width:1400px;margin:auto}} table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:4px;vertical-align:top}}</style></head><body>
@@ -46,7 +49,7 @@ loop ended: {html.escape(report['stop_reason'])}. Twin: <code>twin/twin.sdf</cod
 <h2>Input and final model</h2><table><tr>{_img(out / 'c0' / 'scan.png')}{_img(out / 'model.png')}</tr></table>
 <h2>Per action: interactability, segmentation (predicted | truth), completion, mesh error</h2>
 <table style="width:100%">{''.join(gallery)}</table>
-<h2>Static body</h2><table><tr>{_img(out / 'body' / 'completion.png')}{_img(out / 'body' / 'mesh_error.png')}</tr></table>
+{stop_map}<h2>Static body</h2><table><tr>{_img(out / 'body' / 'completion.png')}{_img(out / 'body' / 'mesh_error.png')}</tr></table>
 <h2>Time (s)</h2><table>{timing}</table></body></html>
 """
     path = out / "report.html"

@@ -16,6 +16,7 @@ import numpy as np
 import open3d as o3d
 from pydrake.math import RigidTransform
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from drake_recon.config import ScanConfig
 from drake_recon.errors import InputError
@@ -42,6 +43,8 @@ class Scan:
     T_NW: np.ndarray  # (4, 4)
     part_names: list[str]
     joint_positions: dict[str, float]
+    # Evaluation only (the truth behind the simulation): each view's registration error, mm (``view_error_mm``).
+    view_errors_mm: np.ndarray = dc.field(default_factory=lambda: np.zeros(0))
 
     @property
     def points_norm(self) -> np.ndarray:
@@ -52,7 +55,7 @@ class Scan:
         np.savez_compressed(out / "scan.npz", points=self.points, normals=self.normals, part_ids=self.part_ids,
                             interior=self.interior, camera_poses=self.camera_poses, T_NW=self.T_NW,
                             part_names=np.array(self.part_names), joint_names=np.array(list(self.joint_positions)),
-                            joint_positions=np.array(list(self.joint_positions.values()), float))
+                            joint_positions=np.array(list(self.joint_positions.values()), float), view_errors_mm=self.view_errors_mm)
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points.astype(float)))
         pcd.normals = o3d.utility.Vector3dVector(self.normals.astype(float))
         pcd.colors = o3d.utility.Vector3dVector(part_colors(self.part_ids))
@@ -62,7 +65,17 @@ class Scan:
     def load(path: Path) -> "Scan":
         d = np.load(path)
         return Scan(d["points"], d["normals"], d["part_ids"], d["interior"], d["camera_poses"], d["T_NW"],
-                    [str(s) for s in d["part_names"]], dict(zip([str(s) for s in d["joint_names"]], d["joint_positions"].tolist())))
+                    [str(s) for s in d["part_names"]], dict(zip([str(s) for s in d["joint_names"]], d["joint_positions"].tolist())),
+                    d["view_errors_mm"] if "view_errors_mm" in d.files else np.zeros(0))
+
+
+def view_error_mm(view: "View") -> float:
+    """Evaluation only: how far, on average, a registered view's points sit from where they truly are
+    (mm), the sensor's noise averaged out by a rigid fit of the measured points to the clean ones."""
+    a, b = np.asarray(view.points, float), np.asarray(view.clean, float)
+    R, _ = Rotation.align_vectors(b - b.mean(0), a - a.mean(0))
+    fitted = (a - a.mean(0)) @ R.as_matrix().T + b.mean(0)
+    return float(np.linalg.norm(fitted - a, axis=1).mean() * 1000)
 
 
 def part_colors(part_ids: np.ndarray) -> np.ndarray:
@@ -235,7 +248,8 @@ class Scanner:
         interior = self.interior_flags(context, clean[idx], ids[idx], nrm[idx])
         return Scan(points=pts[idx].astype(np.float32), normals=nrm[idx].astype(np.float32), part_ids=ids[idx].astype(np.int16),
                     interior=interior, camera_poses=np.stack([v.X_WC for v in views]), T_NW=np.asarray(self.world.gt.T_NW),
-                    part_names=[p.name for p in self.world.gt.parts], joint_positions=self.world.joint_positions(context))
+                    part_names=[p.name for p in self.world.gt.parts], joint_positions=self.world.joint_positions(context),
+                    view_errors_mm=np.array([view_error_mm(v) for v in views]))
 
     # --- ground-truth interior flags ------------------------------------------------------
     def dome_views(self) -> list[np.ndarray]:

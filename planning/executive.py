@@ -38,6 +38,7 @@ GUARD_TICKS = 15  # the force guard acts on the median force over this many tick
 MAX_SHIFT, MAX_YAW_DEG = 0.3, 5.0  # m, deg: far beyond the odometry's 3 cm and 1 degree (several sigma, about the world origin)
 ICP_ITERATIONS = 30  # at most, Gauss-Newton steps per correspondence distance (each stops once a step is under 1e-4)
 REGISTER_ROUNDS = 2  # the scan-to-C0 registration of an opened state, restarted once (ICP from several cm off stops short; more rounds wandered on a fridge)
+NORMAL_AGREE_DEG = 60.0  # registration pairs facing farther apart are different faces (an inner wall behind an outer one)
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
 FOLLOW_NO_FURTHER = "the robot can follow the fitted motion no further"
@@ -410,16 +411,7 @@ class Executive:
         if not self.drive_to_view(eye, target):
             raise InputError("no collision-free way back to the first viewpoint for the scan of the opened state")
         self.localise(c0, moved)
-        scan = self.scan_object(n_points, look=False)
-        source, target = self._comparable(scan.points, c0, moved), _unmoved(c0.points, moved)
-        T = np.eye(4)
-        for _ in range(REGISTER_ROUNDS):  # ICP from a start several cm off stops short; restarting from its result goes on
-            step = register(source @ T[:3, :3].T + T[:3, 3], target)
-            T = step @ T
-            if np.linalg.norm(step[:2, 3]) < 1e-3 and abs(np.arctan2(step[1, 0], step[0, 0])) < 1e-3:
-                break
-        return dc.replace(scan, points=(scan.points @ T[:3, :3].T + T[:3, 3]).astype(np.float32),
-                          normals=(scan.normals @ T[:3, :3].T).astype(np.float32), camera_poses=T @ scan.camera_poses)
+        return self.scan_object(n_points, look=False, c0=c0, moved=moved)
 
     def backed_off(self, q: np.ndarray, fold: bool = False) -> np.ndarray:
         """``q`` with the base moved BACK_OFF straight away from what the cup faces, the arm folded or as it is."""
@@ -453,24 +445,50 @@ class Executive:
         keep[keep] = ~self.scanner.hidden_at_rest(points[keep], c0)
         return points[keep]
 
-    def scan_object(self, n_points: int | None = None, look: bool = True) -> Scan:
+    def scan_object(self, n_points: int | None = None, look: bool = True, c0: Scan | None = None,
+                    moved: Callable[[np.ndarray], np.ndarray] | None = None) -> Scan:
         """The paper's three-view scan with the head camera: from where the robot stands, then
-        from the two front sides of the box it estimates; later views are registered to the first."""
+        from the two front sides of the box it estimates. Later views are registered to the first; in a
+        scan of an opened state (``c0`` given) every view is registered to C0 on its own instead, leaving
+        out what ``moved`` marks: the side views of an open fridge, registered to its front view, slid
+        5 cm each, and the fused scan ended 14 cm off C0."""
         if look:
             self.look_at(self.world.X_WO[:3, 3] + np.array([0.0, 0.0, 0.6]))
             self.settle(0.6)
         first = self.capture()
         if len(first.points) < 200:
             raise InputError("empty scan: the head camera sees no object from where the robot stands")
-        views = [first]
         center = (first.points.min(0) + first.points.max(0)) / 2
+        side = []
         for X in self.scanner.side_views(first.points, first.X_WC):
-            if not self.drive_to_view(X[:3, 3], center):
-                continue  # fuse the views the robot could take
-            view = self.capture()
-            T = register(view.points, first.points)
-            views.append(dc.replace(view, points=view.points @ T[:3, :3].T + T[:3, 3], X_WC=T @ view.X_WC))
+            if self.drive_to_view(X[:3, 3], center):  # fuse the views the robot could take
+                side.append(self.capture())
+        if c0 is None:
+            views = [first] + [_moved_view(v, register(v.points, first.points)) for v in side]
+        else:
+            views = self.registered_to(c0, moved, first, side)
         return self.scanner.fuse(self.context, views, self.rng, n_points)
+
+    def registered_to(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None, first: View, side: list[View]) -> list[View]:
+        """The views of an opened state, each in C0's frame. A side view sees the body's side walls, which
+        did not move, and goes to C0 on its own (the moved part left out, pairs facing apart dropped: an
+        inner wall seen through the opening lies a wall's thickness behind the outer face C0 saw, facing
+        the other way). The first view looks into the opening and shares little with C0 (registered to
+        it alone it stayed 3 to 8 cm off on an open oven, dishwasher and fridge), so it goes to C0 plus
+        the registered side views, which saw the same open part and interior."""
+        with_normals = [(v, _view_normals(v)) for v in [first, *side]]
+        target, target_normals = _unmoved(c0.points, moved), _unmoved(c0.normals, moved, c0.points)
+        placed = []
+        for v, n in with_normals[1:]:
+            keep = ~moved(v.points) if moved is not None else np.ones(len(v.points), bool)
+            T = _rounds(lambda T: register(_apply(T, v.points[keep]), target, source_normals=n[keep] @ T[:3, :3].T,
+                                           target_normals=target_normals))
+            placed.append((_moved_view(v, T), n @ T[:3, :3].T))
+        v, n = with_normals[0]
+        target = np.concatenate([target, *(p.points for p, _ in placed)])
+        target_normals = np.concatenate([target_normals, *(pn for _, pn in placed)])
+        T = _rounds(lambda T: register(_apply(T, v.points), target, source_normals=n @ T[:3, :3].T, target_normals=target_normals))
+        return [_moved_view(v, T)] + [p for p, _ in placed]
 
     def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief."""
@@ -709,18 +727,32 @@ class Executive:
         self.settle(0.2)
 
 
-def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06) -> np.ndarray:
+def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06, source_normals: np.ndarray | None = None,
+             target_normals: np.ndarray | None = None) -> np.ndarray:
     """Point-to-plane ICP of ``source`` onto ``target`` in the base's three degrees of freedom (x, y, yaw):
     4x4. Hand-written because Open3D's ICP solves for all six: on a view of one fridge door its fine stages
     tilted the cloud by a degree, and that tilt times the door's height came back as 3 to 10 cm of slide once
     cut to planar. Gauss-Newton with a Huber weight, the correspondence distance shrinking from
-    ``max_distance``. A result beyond what odometry can be off (MAX_SHIFT, MAX_YAW_DEG) is ICP sliding along
-    a box's faces, and the identity is returned instead (an opened microwave's scan came back turned by 25
-    degrees)."""
-    src = np.asarray(_cloud(source).voxel_down_sample(0.005).points)
-    tgt = _cloud(target).voxel_down_sample(0.005)
+    ``max_distance``. With both clouds' normals (oriented toward their cameras), pairs facing more than
+    NORMAL_AGREE_DEG apart are dropped. A result beyond what odometry can be off (MAX_SHIFT, MAX_YAW_DEG) is
+    ICP sliding along a box's faces, and the identity is returned instead (an opened microwave's scan came
+    back turned by 25 degrees)."""
+    src_cloud = _cloud(source)
+    if source_normals is not None:
+        src_cloud.normals = o3d.utility.Vector3dVector(np.asarray(source_normals, float))
+    src_cloud = src_cloud.voxel_down_sample(0.005)
+    src, src_n = np.asarray(src_cloud.points), _unit(np.asarray(src_cloud.normals))
+    tgt = _cloud(target)
+    facing = None
+    if target_normals is not None:
+        tgt.normals = o3d.utility.Vector3dVector(np.asarray(target_normals, float))
+        tgt = tgt.voxel_down_sample(0.005)
+        facing = _unit(np.asarray(tgt.normals))  # the oriented normals (averaged per voxel); the fitted ones below have no side
+    else:
+        tgt = tgt.voxel_down_sample(0.005)
     tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
     points, normals = np.asarray(tgt.points), np.asarray(tgt.normals)
+    use_normals = facing is not None and source_normals is not None
     tree = cKDTree(points)
     centre = src.mean(0)  # turning about the cloud's own centre keeps the yaw and the shift apart
     x = np.zeros(3)
@@ -729,6 +761,8 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06)
             p = _turned(src - centre, x)
             d, j = tree.query(p + centre, distance_upper_bound=dist)
             ok = np.isfinite(d)
+            if use_normals:
+                ok[ok] = np.einsum("ij,ij->i", _turned(src_n[ok], np.array([0.0, 0.0, x[2]])), facing[j[ok]]) > np.cos(np.deg2rad(NORMAL_AGREE_DEG))
             if ok.sum() < 10:
                 return np.eye(4)
             p, n = p[ok], normals[j[ok]]
@@ -744,6 +778,36 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06)
     if np.linalg.norm(T[:2, 3]) > MAX_SHIFT or abs(np.degrees(x[2])) > MAX_YAW_DEG:
         return np.eye(4)
     return T
+
+
+def _rounds(step_of: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
+    """ICP restarted from its own result (from a start several cm off it stops short; restarting goes on)."""
+    T = np.eye(4)
+    for _ in range(REGISTER_ROUNDS):
+        step = step_of(T)
+        T = step @ T
+        if np.linalg.norm(step[:2, 3]) < 1e-3 and abs(np.arctan2(step[1, 0], step[0, 0])) < 1e-3:
+            break
+    return T
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12) if len(v) else v
+
+
+def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
+    return p @ T[:3, :3].T + T[:3, 3]
+
+
+def _view_normals(view: View) -> np.ndarray:
+    cloud = _cloud(view.points)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    cloud.orient_normals_towards_camera_location(view.X_WC[:3, 3])
+    return np.asarray(cloud.normals)
+
+
+def _moved_view(view: View, T: np.ndarray) -> View:
+    return dc.replace(view, points=view.points @ T[:3, :3].T + T[:3, 3], X_WC=T @ view.X_WC)
 
 
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
@@ -765,8 +829,9 @@ def _along(s: np.ndarray, values: np.ndarray, at: float) -> np.ndarray:
     return np.array([np.interp(at, s, values[:, k]) for k in range(values.shape[1])])
 
 
-def _unmoved(points: np.ndarray, moved: Callable[[np.ndarray], np.ndarray] | None) -> np.ndarray:
-    return points if moved is None else points[~moved(points)]
+def _unmoved(values: np.ndarray, moved: Callable[[np.ndarray], np.ndarray] | None, points: np.ndarray | None = None) -> np.ndarray:
+    """``values`` (of ``points``, by default the points themselves) where ``moved`` does not mark them."""
+    return values if moved is None else values[~moved(values if points is None else points)]
 
 
 def _planar(xy_yaw: np.ndarray) -> np.ndarray:

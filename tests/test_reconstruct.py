@@ -101,5 +101,7 @@ def test_an_object_without_a_movable_part_reconstructs_its_body(tmp_path):
     report = json.loads((tmp_path / "run" / "report.json").read_text())
     assert report["n_parts_true"] == 0 and report["n_parts_found"] == 0 and report["parts"] == []
     assert np.isfinite(report["body"]["E_recon_cd"]) and report["stop_reason"].startswith(("terminated", "action limit"))
+    # A loop that terminated shows the map it stopped on.
+    assert report["stop_reason"].startswith("action limit") or (tmp_path / "run" / "final_map.png").stat().st_size > 10000
     assert [j.get("name") for j in ET.parse(tmp_path / "run" / "twin" / "twin.sdf").getroot().iter("joint")] == ["body_weld"]
     shutil.rmtree(tmp_path / "run")

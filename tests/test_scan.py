@@ -2,12 +2,13 @@ import numpy as np
 import pytest
 import trimesh
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 from conftest import scan_with
 from drake_recon.errors import InputError
 from drake_recon.objects.categories import CATEGORIES
 from drake_recon.world import Scenario, build_world
-from perception.scanning import Scan, Scanner
+from perception.scanning import Scan, Scanner, View, view_error_mm
 
 SCAN_CASES = [(c, 0) for c in CATEGORIES] + [(c, 1) for c in ("storage", "table", "refrigerator")]
 
@@ -78,6 +79,7 @@ def test_scan_round_trips_through_npz(scanner_of, tmp_path):
     np.testing.assert_array_equal(back.points, scan.points)
     np.testing.assert_array_equal(back.interior, scan.interior)
     assert back.part_names == scan.part_names and back.joint_positions == pytest.approx(scan.joint_positions)
+    np.testing.assert_array_equal(back.view_errors_mm, scan.view_errors_mm)
     assert (tmp_path / "scan.ply").stat().st_size > 8192 * 12
     pn = back.points_norm
     assert pn.min() > -0.6 and pn.max() < 1.6
@@ -133,3 +135,13 @@ def test_what_an_opening_revealed_is_hidden_at_rest(scanner_of):
     assert hidden[~c1.interior & ~door].mean() < 0.15  # the front frame, sides and top C0 saw (0.04)
     assert not hidden[door].any()  # the door swung open stands in front of what C0 saw
     assert scanner.hidden_at_rest(c0.points, c0).mean() < 0.03  # faces behind a handle (0.01)
+
+
+def test_a_views_registration_error_is_measured_through_its_noise(scanner_of):
+    scanner = scanner_of("storage", 4)
+    view = scanner.render(scanner.world.diagram.CreateDefaultContext(), scanner.front_view(), np.random.default_rng(0))
+    assert view_error_mm(view) < 1.0  # the depth noise alone (mm-scale per point) averages out
+    turned = Rotation.from_euler("z", 1.0, degrees=True).as_matrix()
+    off = View(view.clean, view.points @ turned.T + np.array([0.03, 0.0, 0.0]), view.part_ids, view.X_WC)
+    shift = np.linalg.norm(view.points @ turned.T + np.array([0.03, 0.0, 0.0]) - view.points, axis=1).mean() * 1000
+    assert view_error_mm(off) == pytest.approx(shift, rel=0.05)
