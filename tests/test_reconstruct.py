@@ -69,6 +69,8 @@ def test_reconstruct_writes_parts_twin_and_report_and_resumes_a_killed_run(tmp_p
     assert REPORT_KEYS <= set(first) and first["oracle"] is False and first["n_parts_true"] == 2
     assert first["n_parts_found"] == 1 and first["A_action"] == 1.0  # the first pull of the demo object opens a part
     assert first["mIoU_start"] > 0.9 and first["twin"]["cd_at_100"] < 10
+    # The opened state's views were registered to C0 to within a centimetre (measured against the truth).
+    assert 0 < first["registration_mm"] < 10
     record = json.loads((out / "iter_0" / "iteration.json").read_text())
     assert record["result"] == "reconstructed" and (out / "iter_0" / f"{record['part']}.obj").is_file()
     assert (out / "twin" / "twin.sdf").is_file() and (out / "twin" / "twin.urdf").is_file()
