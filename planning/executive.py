@@ -37,7 +37,7 @@ WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
 GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
 MAX_SHIFT, MAX_YAW_DEG = 0.3, 5.0  # m, deg: far beyond the odometry's 3 cm and 1 degree (several sigma, about the world origin)
 ICP_ITERATIONS = 30  # at most, Gauss-Newton steps per correspondence distance (each stops once a step is under 1e-4)
-REGISTER_ROUNDS = 2  # the scan-to-C0 registration of an opened state, restarted once (ICP from several cm off stops short; more rounds wandered on a fridge)
+REGISTER_ROUNDS = 2  # an opened state's registrations to C0 run ICP twice, the second from the first's result (more rounds wandered on a fridge)
 NORMAL_AGREE_DEG = 60.0  # registration pairs facing farther apart are different faces (an inner wall behind an outer one)
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
@@ -448,10 +448,9 @@ class Executive:
     def scan_object(self, n_points: int | None = None, look: bool = True, c0: Scan | None = None,
                     moved: Callable[[np.ndarray], np.ndarray] | None = None) -> Scan:
         """The paper's three-view scan with the head camera: from where the robot stands, then
-        from the two front sides of the box it estimates. Later views are registered to the first; in a
-        scan of an opened state (``c0`` given) every view is registered to C0 on its own instead, leaving
-        out what ``moved`` marks: the side views of an open fridge, registered to its front view, slid
-        5 cm each, and the fused scan ended 14 cm off C0."""
+        from the two front sides of the box it estimates; later views are registered to the first. In a
+        scan of an opened state (``c0`` given, ``moved`` marking where the part moved) the views are
+        then brought into C0's frame (``registered_to``)."""
         if look:
             self.look_at(self.world.X_WO[:3, 3] + np.array([0.0, 0.0, 0.6]))
             self.settle(0.6)
@@ -812,7 +811,7 @@ def _view_normals(view: View) -> np.ndarray:
 
 
 def _moved_view(view: View, T: np.ndarray) -> View:
-    return dc.replace(view, points=view.points @ T[:3, :3].T + T[:3, 3], X_WC=T @ view.X_WC)
+    return dc.replace(view, points=_apply(T, view.points), X_WC=T @ view.X_WC)
 
 
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
