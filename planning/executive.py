@@ -38,6 +38,7 @@ GUARD_TICKS = 15  # the force guard acts on the median force over this many tick
 MAX_SHIFT, MAX_YAW_DEG = 0.3, 5.0  # m, deg: far beyond the odometry's 3 cm and 1 degree (several sigma, about the world origin)
 ICP_ITERATIONS = 30  # at most, Gauss-Newton steps per correspondence distance (each stops once a step is under 1e-4)
 REGISTER_ROUNDS = 2  # an opened state's registrations to C0 run ICP twice, the second from the first's result (more rounds wandered on a fridge)
+REGISTER_VOXEL = 0.01  # m: the opened state's views are thinned to this before their registrations
 NORMAL_AGREE_DEG = 60.0  # registration pairs facing farther apart are different faces (an inner wall behind an outer one)
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
@@ -478,21 +479,24 @@ class Executive:
         views, which saw the same open part and interior. On one pull each of an oven, two dishwashers,
         a microwave, two fridges and a table the views ended 6 mm off on average (largest 34), against
         32 (77) all together only and 38 (137) one by one only."""
-        together = self._comparable(np.concatenate([v.points for v in views]), c0, moved)
-        T = _rounds(lambda T: register(_apply(T, together), _unmoved(c0.points, moved)))
-        with_normals = [(_moved_view(v, T), _view_normals(v) @ T[:3, :3].T) for v in views]
+        # Each view thinned to REGISTER_VOXEL first: its 40,000 to 140,000 points took half a minute a scan.
+        thin = [dc.replace(v, points=np.asarray(_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points)) for v in views]
+        together = self._comparable(np.concatenate([v.points for v in thin]), c0, moved)
+        T0 = _rounds(lambda T: register(_apply(T, together), _unmoved(c0.points, moved)))
+        with_normals = [(_moved_view(v, T0), _view_normals(v) @ T0[:3, :3].T) for v in thin]
         target, target_normals = _unmoved(c0.points, moved), _unmoved(c0.normals, moved, c0.points)
-        placed = []
+        Ts, placed = [], []
         for v, n in with_normals[1:]:
             keep = ~moved(v.points) if moved is not None else np.ones(len(v.points), bool)
             T = _rounds(lambda T: register(_apply(T, v.points[keep]), target, source_normals=n[keep] @ T[:3, :3].T,
                                            target_normals=target_normals))
-            placed.append((_moved_view(v, T), n @ T[:3, :3].T))
+            Ts.append(T @ T0)
+            placed.append((_apply(T, v.points), n @ T[:3, :3].T))
         v, n = with_normals[0]
-        target = np.concatenate([target, *(p.points for p, _ in placed)])
+        target = np.concatenate([target, *(p for p, _ in placed)])
         target_normals = np.concatenate([target_normals, *(pn for _, pn in placed)])
         T = _rounds(lambda T: register(_apply(T, v.points), target, source_normals=n @ T[:3, :3].T, target_normals=target_normals))
-        return [_moved_view(v, T)] + [p for p, _ in placed]
+        return [_moved_view(view, T_view) for view, T_view in zip(views, [T @ T0, *Ts])]
 
     def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief."""
