@@ -69,6 +69,14 @@ class Scan:
                     d["view_errors_mm"] if "view_errors_mm" in d.files else np.zeros(0))
 
 
+def normals_toward(points: np.ndarray, eye: np.ndarray, knn: int) -> np.ndarray:
+    """Normals of one view's points from their ``knn`` neighbours, turned toward the camera at ``eye``."""
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn))
+    pcd.orient_normals_towards_camera_location(eye)
+    return np.asarray(pcd.normals)
+
+
 def view_error_mm(view: "View") -> float:
     """Evaluation only: how far, on average, a registered view's points sit from where they truly are
     (mm), the sensor's noise averaged out by a rigid fit of the measured points to the clean ones."""
@@ -234,11 +242,8 @@ class Scanner:
         for view in views:
             keep = rng.permutation(len(view.points))[:per_view]
             p = view.points[keep]
-            pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
-            pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(c.normal_knn))
-            pcd.orient_normals_towards_camera_location(view.X_WC[:3, 3])
             pts.append(p)
-            nrm.append(np.asarray(pcd.normals))
+            nrm.append(normals_toward(p, view.X_WC[:3, 3], c.normal_knn))
             clean.append(view.clean[keep])
             ids.append(view.part_ids[keep])
         pts, nrm, clean, ids = map(np.concatenate, (pts, nrm, clean, ids))

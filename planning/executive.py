@@ -26,7 +26,7 @@ from drake_recon.metrics import chamfer
 from drake_recon.robot import ARM_JOINTS, BASE_JOINTS, READY_ARM, TORSO_JOINT, TUCKED_ARM
 from drake_recon.world import World
 from perception.sampling import farthest_point_indices
-from perception.scanning import Scan, Scanner, View
+from perception.scanning import Scan, Scanner, View, normals_toward
 from planning.control import RobotCommand
 from planning.motion_fit import FittedMotion
 from planning.opening import OpeningConfig
@@ -39,6 +39,7 @@ MAX_SHIFT, MAX_YAW_DEG = 0.3, 5.0  # m, deg: far beyond the odometry's 3 cm and 
 ICP_ITERATIONS = 30  # at most, Gauss-Newton steps per correspondence distance (each stops once a step is under 1e-4)
 REGISTER_ROUNDS = 2  # an opened state's registrations to C0 run ICP twice, the second from the first's result (more rounds wandered on a fridge)
 REGISTER_VOXEL = 0.01  # m: the opened state's views are thinned to this before their registrations
+NORMAL_KNN = 20  # neighbours for the registrations' normals
 NORMAL_AGREE_DEG = 60.0  # registration pairs facing farther apart are different faces (an inner wall behind an outer one)
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
@@ -471,31 +472,31 @@ class Executive:
     def registered_to(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None, views: list[View]) -> list[View]:
         """The views of an opened state (the first, then the side views registered to it), each brought into
         C0's frame. First all together, on the points C0 has a counterpart for (``_comparable``): the side
-        views start up to 14 cm off (a degree of yaw 4 m from a fridge), beyond ICP's reach on the little
+        views start up to 14 cm off (two degrees of yaw, 4 m from a fridge), beyond ICP's reach on the little
         they share with C0. Then one by one: a side view sees the body's side walls, which did not move,
         and goes to C0 on its own (the moved part left out, pairs facing apart dropped: an inner wall seen
         through the opening lies a wall's thickness behind the outer face C0 saw, facing the other way);
         the first view looks into the opening and shares little with C0, so it goes to C0 plus the side
         views, which saw the same open part and interior. On one pull each of an oven, two dishwashers,
         a microwave, two fridges and a table the views ended 3.6 mm off on average (largest 16), against
-        32 (77) all together only and 38 (137) one by one only."""
+        32 (77) all together only and 38 (137) one by one only (those two on the unthinned views)."""
         # Each view thinned to REGISTER_VOXEL first: its 40,000 to 140,000 points took half a minute a scan.
-        thin = [dc.replace(v, points=np.asarray(_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points)) for v in views]
-        together = self._comparable(np.concatenate([v.points for v in thin]), c0, moved)
+        thin = [np.asarray(_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points) for v in views]
+        together = self._comparable(np.concatenate(thin), c0, moved)
         T0 = _rounds(lambda T: register(_apply(T, together), _unmoved(c0.points, moved)))
-        with_normals = [(_moved_view(v, T0), _view_normals(v) @ T0[:3, :3].T) for v in thin]
+        with_normals = [(_apply(T0, p), normals_toward(p, v.X_WC[:3, 3], NORMAL_KNN) @ T0[:3, :3].T) for p, v in zip(thin, views)]
         target, target_normals = _unmoved(c0.points, moved), _unmoved(c0.normals, moved, c0.points)
         Ts, placed = [], []
-        for v, n in with_normals[1:]:
-            keep = ~moved(v.points) if moved is not None else np.ones(len(v.points), bool)
-            T = _rounds(lambda T: register(_apply(T, v.points[keep]), target, source_normals=n[keep] @ T[:3, :3].T,
+        for p, n in with_normals[1:]:
+            source, source_normals = _unmoved(p, moved), _unmoved(n, moved, p)
+            T = _rounds(lambda T: register(_apply(T, source), target, source_normals=source_normals @ T[:3, :3].T,
                                            target_normals=target_normals))
             Ts.append(T @ T0)
-            placed.append((_apply(T, v.points), n @ T[:3, :3].T))
-        v, n = with_normals[0]
-        target = np.concatenate([target, *(p for p, _ in placed)])
-        target_normals = np.concatenate([target_normals, *(pn for _, pn in placed)])
-        T = _rounds(lambda T: register(_apply(T, v.points), target, source_normals=n @ T[:3, :3].T, target_normals=target_normals))
+            placed.append((_apply(T, p), n @ T[:3, :3].T))  # the whole view: its open part is the first view's too
+        p, n = with_normals[0]
+        target = np.concatenate([target, *(q for q, _ in placed)])
+        target_normals = np.concatenate([target_normals, *(qn for _, qn in placed)])
+        T = _rounds(lambda T: register(_apply(T, p), target, source_normals=n @ T[:3, :3].T, target_normals=target_normals))
         return [_moved_view(view, T_view) for view, T_view in zip(views, [T @ T0, *Ts])]
 
     def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
@@ -758,7 +759,7 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
         facing = _unit(np.asarray(tgt.normals))  # the oriented normals (averaged per voxel); the fitted ones below have no side
     else:
         tgt = tgt.voxel_down_sample(0.005)
-    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
+    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(NORMAL_KNN))
     points, normals = np.asarray(tgt.points), np.asarray(tgt.normals)
     use_normals = facing is not None and source_normals is not None
     tree = cKDTree(points)
@@ -805,13 +806,6 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     return p @ T[:3, :3].T + T[:3, 3]
-
-
-def _view_normals(view: View) -> np.ndarray:
-    cloud = _cloud(view.points)
-    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(20))
-    cloud.orient_normals_towards_camera_location(view.X_WC[:3, 3])
-    return np.asarray(cloud.normals)
 
 
 def _moved_view(view: View, T: np.ndarray) -> View:
