@@ -21,7 +21,7 @@ from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _d
 from drake_recon.metrics import mean_iou, segmentation_accuracy
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
 from perception.action_selection import best_candidate, should_stop
-from perception.cloud_update import Cloud, opened_amount, part_cloud, update_static
+from perception.cloud_update import Cloud, masked_exterior, opened_amount, part_cloud, update_static
 from perception.completion_net import CompletionNet
 from perception.interaction_net import InteractionNet
 from perception.meshing import DEFAULT_MESHER, mesh_cloud
@@ -315,7 +315,7 @@ class Loop:
         state.parts.append(model)
         # The update (loop step 9): the part leaves the static cloud, what its opening revealed joins it.
         state.static = update_static(S, L0, C1, L1)
-        state.exterior = state.exterior.subset(L0[cKDTree(S.points).query(state.exterior.points)[1]] != MOVING)
+        state.exterior = masked_exterior(state.exterior, S, L0, merged)
         record |= {"result": "reconstructed", "part": name, "fitted": fit.to_dict(), "completion": how,
                    "n_moving_start": n_moving, "static_points": len(state.static)}
         self.say(f"iter {k} | {name} reconstructed; the static cloud now holds {len(state.static)} points")

@@ -21,6 +21,10 @@ from perception.segmentation_data import MOVING, REVEALED
 VOXEL = 0.005  # m; about the scans' point spacing on a 1 m object at 8,192 points
 OUTLIER_NEIGHBOURS, OUTLIER_RADIUS = 3, 0.04  # m; isolated points, several scan spacings from any other
 NEAR_P0 = 0.05  # m; P1 moved back lies this close to P0 (a part's thickness) or was mislabelled
+# m; a reconstructed part's seam with its neighbours: the segmentation's boundary is uncertain by a few
+# scan spacings, and points left there drew pulls that rebuilt the part (storage seed 5: drawer_1's
+# edge, 14 mm from its merged cloud, pulled again after the drawer was reconstructed).
+PART_MASK_MARGIN = 0.02
 
 
 @dc.dataclass
@@ -52,6 +56,14 @@ def merge(first: Cloud, second: Cloud, voxel: float = VOXEL) -> Cloud:
 def update_static(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, voxel: float = VOXEL) -> Cloud:
     """C0 <- (C0 minus P0) plus P1_interior."""
     return merge(c0.subset(labels0 != MOVING), c1.subset(labels1 == REVEALED), voxel)
+
+
+def masked_exterior(exterior: Cloud, c0: Cloud, labels0: np.ndarray, part: Cloud, margin: float = PART_MASK_MARGIN) -> Cloud:
+    """The interaction map's input once a part is reconstructed (the paper's mask): the exterior
+    without the points C0 labelled moving, nor those within ``margin`` of the part's merged cloud."""
+    on_part = labels0[cKDTree(c0.points).query(exterior.points)[1]] == MOVING
+    near_part = cKDTree(part.points).query(exterior.points, distance_upper_bound=margin)[0] < margin
+    return exterior.subset(~on_part & ~near_part)
 
 
 def undo_motion(cloud: Cloud, joint_type: str, origin: np.ndarray, direction: np.ndarray, amount: float) -> Cloud:

@@ -11,7 +11,7 @@ from drake_recon.cli import main
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
-from perception.cloud_update import Cloud, merge, opened_amount, part_cloud, undo_motion, update_static
+from perception.cloud_update import Cloud, masked_exterior, merge, opened_amount, part_cloud, undo_motion, update_static
 from perception.segmentation_data import MOVING, REVEALED, STATIC, SegmentationDataConfig, make_pair, object_pairs
 from perception.segmentation_net import VARIANTS, SegmentationNet, SegmentationNetConfig
 from perception.systems import SegmentationSystem, point_cloud
@@ -180,6 +180,19 @@ def test_update_removes_the_part_adds_the_revealed_interior_and_deduplicates():
     part = part_cloud(c0, np.array([STATIC, MOVING, STATIC]), c1, np.array([STATIC, MOVING, STATIC]), "prismatic",
                       np.zeros(3), [1.0, 0, 0], 4.0)
     assert sorted(part.points[:, 0].tolist()) == [1.0]  # C1's drawer point moved back onto C0's
+
+
+def test_the_mask_takes_the_part_and_its_seam_not_its_neighbour():
+    # Two drawer fronts one above the other (x = 0), the upper one reconstructed; the segmentation
+    # labelled its lowest row static.
+    y, z = np.meshgrid(np.linspace(0, 0.4, 41), np.linspace(0, 0.4, 41))
+    front = np.column_stack([np.zeros(y.size), y.ravel(), z.ravel()])
+    c0 = Cloud(front, np.tile([1.0, 0, 0], (len(front), 1)))
+    upper = front[:, 2] > 0.2
+    labels = np.where(upper & (front[:, 2] > 0.215), MOVING, STATIC)
+    exterior = masked_exterior(c0, c0, labels, c0.subset(labels == MOVING))
+    assert exterior.points[:, 2].max() < 0.2  # the row left static lay within the seam's margin
+    assert np.count_nonzero(exterior.points[:, 2] < 0.2) > 0.95 * np.count_nonzero(~upper)  # the lower front stays
 
 
 @pytest.mark.parametrize("variant", list(MODEL_FILES))
