@@ -21,6 +21,7 @@ from perception.segmentation_data import MOVING, REVEALED
 VOXEL = 0.005  # m; about the scans' point spacing on a 1 m object at 8,192 points
 OUTLIER_NEIGHBOURS, OUTLIER_RADIUS = 3, 0.04  # m; isolated points, several scan spacings from any other
 NEAR_P0 = 0.05  # m; P1 moved back lies this close to P0 (a part's thickness) or was mislabelled
+REST_BOX_MARGIN = 0.02  # m; about the scans' noise and registration error at the box's faces
 # m; a reconstructed part's seam with its neighbours: the segmentation's boundary is uncertain by a few
 # scan spacings, and points left there drew pulls that rebuilt the part (storage seed 5: drawer_1's
 # edge, 14 mm from its merged cloud, pulled again after the drawer was reconstructed).
@@ -112,14 +113,19 @@ def without_outliers(cloud: Cloud) -> Cloud:
 
 def part_cloud(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str, origin: np.ndarray,
                direction: np.ndarray, amount: float, voxel: float = VOXEL) -> Cloud:
-    """P0 plus P1 brought into the rest pose, de-duplicated, outliers removed. Of a revolute part's P1,
-    only points that land within NEAR_P0 of P0 are kept: a door's or lid's inner face does, while
-    static points mislabelled as moving are carried by the whole motion (a fridge door opened to
-    111 degrees swung its mislabelled shelves a metre away, E_recon CD 75). A drawer keeps all of
-    P1: its box, which P0 never saw, lies deep behind its front (the filter cut the default
-    object's drawer to its front, CD 5.5 -> 31)."""
+    """P0 plus P1 brought into the rest pose, de-duplicated, outliers removed. Static points of C1
+    mislabelled as moving are carried by the whole motion, so of P1 only points that land inside
+    C0's box (grown by REST_BOX_MARGIN) are kept: the part at rest lies inside the object. A
+    drawer's cavity labelled moving landed behind the back wall, and its few dozen points
+    stretched the part frame the completion works in (storage seed 5's drawer: E_recon CD 16 ->
+    1.6). Of a revolute part's P1, only points within NEAR_P0 of P0 are kept: a door's or lid's
+    inner face lands there, while a fridge door opened to 111 degrees swung its mislabelled shelves a
+    metre away (E_recon CD 75). A drawer keeps the rest of P1: its box, which P0 never saw, lies deep
+    behind its front (the NEAR_P0 filter cut the default object's drawer to its front, CD 5.5 -> 31)."""
     p0 = c0.subset(labels0 == MOVING)
     moved_back = undo_motion(c1.subset(labels1 == MOVING), joint_type, origin, direction, amount)
+    lo, hi = c0.points.min(0) - REST_BOX_MARGIN, c0.points.max(0) + REST_BOX_MARGIN
+    moved_back = moved_back.subset(np.all((moved_back.points >= lo) & (moved_back.points <= hi), axis=1))
     if joint_type == "revolute" and len(p0) >= 30 and len(moved_back):
         moved_back = moved_back.subset(cKDTree(p0.points).query(moved_back.points)[0] < NEAR_P0)
     return without_outliers(merge(p0, moved_back, voxel))

@@ -169,6 +169,22 @@ def test_the_part_cloud_drops_static_points_mislabelled_as_moving():
     assert len(part) > 400
 
 
+def test_the_part_cloud_keeps_a_drawer_inside_the_object_at_rest():
+    rng = np.random.default_rng(3)
+    # C0: a cabinet 0.5 deep (front at x = 0, back wall at x = -0.5); its drawer's front is P0.
+    front = np.column_stack([np.zeros(300), rng.uniform(0, 0.5, 300), rng.uniform(0.3, 0.5, 300)])
+    back = np.column_stack([np.full(300, -0.5), rng.uniform(0, 0.5, 300), rng.uniform(0, 0.8, 300)])
+    c0 = Cloud(np.vstack([front, back]), np.tile([1.0, 0, 0], (600, 1)))
+    labels0 = np.r_[np.full(300, MOVING), np.full(300, STATIC)]
+    # C1: the drawer pulled 0.4 out, its floor seen; the cavity it left, 10-40 cm deep, labelled moving too.
+    floor = np.column_stack([rng.uniform(-0.05, 0.4, 300), rng.uniform(0, 0.5, 300), np.full(300, 0.3)])
+    cavity = np.column_stack([rng.uniform(-0.4, -0.1, 100), rng.uniform(0, 0.5, 100), np.full(100, 0.28)])
+    c1 = Cloud(np.vstack([front + [0.4, 0, 0], floor, cavity]), np.tile([0, 0, 1.0], (700, 1)))
+    part = part_cloud(c0, labels0, c1, np.full(700, MOVING), "prismatic", np.zeros(3), [1.0, 0, 0], 0.4)
+    assert part.points[:, 0].min() > -0.5  # the cavity, carried behind the back wall, is gone
+    assert part.points[:, 0].min() < -0.4  # the drawer's floor, deep behind its front, stays
+
+
 def test_update_removes_the_part_adds_the_revealed_interior_and_deduplicates():
     c0 = Cloud(np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]]), np.tile([0, 0, 1.0], (3, 1)))
     c1 = Cloud(np.array([[0.001, 0, 0], [5.0, 0, 0], [3.0, 0, 0]]), np.tile([0, 1.0, 0], (3, 1)))
