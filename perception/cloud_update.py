@@ -120,12 +120,24 @@ def part_cloud(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, j
     stretched the part frame the completion works in (storage seed 5's drawer: E_recon CD 16 ->
     1.6). Of a revolute part's P1, only points within NEAR_P0 of P0 are kept: a door's or lid's
     inner face lands there, while a fridge door opened to 111 degrees swung its mislabelled shelves a
-    metre away (E_recon CD 75). A drawer keeps the rest of P1: its box, which P0 never saw, lies deep
-    behind its front (the NEAR_P0 filter cut the default object's drawer to its front, CD 5.5 -> 31)."""
+    metre away (E_recon CD 75). A drawer keeps P1 within its front's outline: its box, which P0 never
+    saw, lies deep behind its front (the NEAR_P0 filter cut the default object's drawer to its front,
+    CD 5.5 -> 31)."""
     p0 = c0.subset(labels0 == MOVING)
     moved_back = undo_motion(c1.subset(labels1 == MOVING), joint_type, origin, direction, amount)
     lo, hi = c0.points.min(0) - REST_BOX_MARGIN, c0.points.max(0) + REST_BOX_MARGIN
     moved_back = moved_back.subset(np.all((moved_back.points >= lo) & (moved_back.points <= hi), axis=1))
-    if joint_type == "revolute" and len(p0) >= 30 and len(moved_back):
-        moved_back = moved_back.subset(cKDTree(p0.points).query(moved_back.points)[0] < NEAR_P0)
+    if len(p0) >= 30 and len(moved_back):
+        if joint_type == "revolute":
+            moved_back = moved_back.subset(cKDTree(p0.points).query(moved_back.points)[0] < NEAR_P0)
+        else:
+            moved_back = moved_back.subset(_behind_outline(moved_back.points, p0.points, direction))
     return without_outliers(merge(p0, moved_back, voxel))
+
+
+def _behind_outline(points: np.ndarray, front: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """Which points lie within the outline of a drawer's front seen along its axis (grown by
+    REST_BOX_MARGIN): its box hides behind the front, which overlaps the walls around it."""
+    across = np.linalg.svd(np.asarray(direction, float)[None] / np.linalg.norm(direction))[2][1:]  # two axes normal to it
+    uv, uv0 = points @ across.T, front @ across.T
+    return np.all((uv >= uv0.min(0) - REST_BOX_MARGIN) & (uv <= uv0.max(0) + REST_BOX_MARGIN), axis=1)

@@ -179,10 +179,14 @@ def test_the_part_cloud_keeps_a_drawer_inside_the_object_at_rest():
     # C1: the drawer pulled 0.4 out, its floor seen; the cavity it left, 10-40 cm deep, labelled moving too.
     floor = np.column_stack([rng.uniform(-0.05, 0.4, 300), rng.uniform(0, 0.5, 300), np.full(300, 0.3)])
     cavity = np.column_stack([rng.uniform(-0.4, -0.1, 100), rng.uniform(0, 0.5, 100), np.full(100, 0.28)])
-    c1 = Cloud(np.vstack([front + [0.4, 0, 0], floor, cavity]), np.tile([0, 0, 1.0], (700, 1)))
-    part = part_cloud(c0, labels0, c1, np.full(700, MOVING), "prismatic", np.zeros(3), [1.0, 0, 0], 0.4)
+    # and a shelf below the drawer, inside the cabinet, carried back into the cabinet but under the front.
+    shelf = np.column_stack([rng.uniform(0.0, 0.3, 100), rng.uniform(0, 0.5, 100), np.full(100, 0.1)])
+    c1 = Cloud(np.vstack([front + [0.4, 0, 0], floor, cavity, shelf]), np.tile([0, 0, 1.0], (800, 1)))
+    part = part_cloud(c0, labels0, c1, np.full(800, MOVING), "prismatic", np.zeros(3), [1.0, 0, 0], 0.4)
     assert part.points[:, 0].min() > -0.5  # the cavity, carried behind the back wall, is gone
+    assert part.points[:, 2].min() > 0.25  # the shelf, below the front's outline, too
     assert part.points[:, 0].min() < -0.4  # the drawer's floor, deep behind its front, stays
+    assert len(part) > 550
 
 
 def test_update_removes_the_part_adds_the_revealed_interior_and_deduplicates():
