@@ -175,7 +175,7 @@ def build_world(scenario: Scenario, meshcat=None) -> World:
         head = plant.GetFrameByName(CAMERA_FRAME, robot)
         camera.set_default_parent_frame_id(plant.GetBodyFrameIdOrThrow(head.body().index()))
         camera.set_default_X_PB(head.GetFixedPoseInBodyFrame())
-        controller = builder.AddNamedSystem("controller", FetchController())
+        controller = builder.AddNamedSystem("controller", FetchController(plant.time_step()))
         builder.Connect(plant.get_state_output_port(robot), controller.state_port)
         builder.Connect(controller.get_output_port(), plant.get_actuation_input_port(robot))
         builder.ExportInput(controller.command_port, "robot_command")

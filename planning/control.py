@@ -37,8 +37,10 @@ class RobotCommand:
 
 
 class FetchController(LeafSystem):
-    def __init__(self):
+    def __init__(self, time_step: float = 0.0):
+        """``time_step``: the plant's discrete step, over which the actuation is held."""
         super().__init__()
+        self.dt = time_step
         self.plant, self.instance = robot_only_plant()
         self.context = self.plant.CreateDefaultContext()
         n = self.plant.num_positions()
@@ -70,7 +72,15 @@ class FetchController(LeafSystem):
         q, v = x[: self.n], x[self.n:]
         self.plant.SetPositionsAndVelocities(self.context, x)
         tau = -self.plant.CalcGravityGeneralizedForces(self.context)
-        joint = self.kp * (cmd.q_ref - q) + self.kd * (cmd.v_ref - v)
+        kd = self.kd.copy()
+        if cmd.cup_target is not None:
+            kd[self.arm] = 0.0
+        # The damping the joints get over the coming step, solved as an implicit step would: the actuation
+        # is held for a whole plant step, and explicit damping on a light mode rings instead of settling
+        # (a straight elbow's two roll joints: dt M^-1 Kd up to 6.6 at 2 ms, the arm stuck 42 cm short).
+        M = self.plant.CalcMassMatrix(self.context)
+        v_next = np.linalg.solve(M + self.dt * np.diag(kd), M @ v + self.dt * kd * cmd.v_ref)
+        joint = self.kp * (cmd.q_ref - q) + kd * (cmd.v_ref - v_next)
         tau += joint
         if cmd.cup_target is not None:
             tau[self.arm] -= joint[self.arm]  # the arm answers to the impedance alone
