@@ -568,11 +568,13 @@ class Executive:
         rec.sim_s = self.now() - t0
         return rec
 
-    def push_back(self, rec: PullRecord, overshoot: float = 0.015) -> None:
+    def push_back(self, rec: PullRecord, overshoot: float = 0.015, ease_s: float = 0.5) -> None:
         """Drive the cup back along the recorded path, the base and torso back along theirs, then the
-        cup a little past its start to seat the part."""
+        cup a little past its start to seat the part, and back to its start for ``ease_s`` before it
+        lets go: a drawer pressed into its stop and let go at once sprang 1 cm back out (no joint friction)."""
         c = self.config
         path, body, axes = (np.asarray(x)[::-1] for x in (rec.cup_path, rec.body_path, rec.cup_axes))
+        start = path[-1]
         end_dir = path[-1] - path[max(len(path) - 5, 0)]
         if np.linalg.norm(end_dir) > 1e-6:
             path = np.vstack([path, path[-1] + overshoot * end_dir / np.linalg.norm(end_dir)])
@@ -590,6 +592,11 @@ class Executive:
             self._step()
             if (self.now() - t0) * c.restore_speed > s[-1] + 0.05:
                 break
+        t1 = self.now()
+        while self.now() - t1 < ease_s:
+            self._send(q_ref, np.zeros(self.n), cup_target=start, pull_dir=np.array([1.0, 0, 0]), cup_axis=axes[-1],
+                       k_along=700.0, k_across=700.0, f_max=35.0)
+            self._step()
         self.q_ref = q_ref
 
     def record(self, rec: PullRecord) -> np.ndarray:
