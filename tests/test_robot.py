@@ -4,7 +4,7 @@ from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.analysis import Simulator
 
-from drake_recon.robot import FETCH_SDF, RobotConfig
+from drake_recon.robot import ARM_JOINTS, FETCH_SDF, RobotConfig
 from drake_recon.world import Scenario, build_world
 from planning.control import RobotCommand
 from planning.executive import _planar, register
@@ -42,6 +42,24 @@ def test_controller_holds_the_robot_against_gravity(robot_world):
     q1 = robot_world.diagram.GetOutputPort("robot_state").Eval(context)[:n]
     assert np.max(np.abs(q1 - q0)) < 2e-3
     assert not robot_world.suction.is_attached(context)  # constraints start active: the world switches the cup off
+
+
+def test_controller_settles_the_roll_joints_of_a_straight_elbow(robot_world):
+    # With the elbow straight, the upper-arm and forearm rolls turn nearly the same bodies about one axis:
+    # damping held over a 2 ms step rang on that light mode (the joints spun at 12 rad/s and stayed put).
+    context = robot_world.new_context()
+    plant, robot = robot_world.plant, robot_world.robot
+    plant_context = plant.GetMyContextFromRoot(context)
+    first = min(plant.get_joint(j).position_start() for j in plant.GetJointIndices(robot) if plant.get_joint(j).num_positions())
+    arm = [plant.GetJointByName(j, robot).position_start() - first for j in ARM_JOINTS]
+    q = plant.GetPositions(plant_context, robot)
+    q[arm] = [1.3, 0.0, -0.96, 0.07, 1.16, 1.5, -1.32]  # the pose microwave seed 0's arm stalled in
+    plant.SetPositions(plant_context, robot, q)
+    goal = q.copy()
+    goal[arm] = [1.3, 0.0, -0.62, 0.07, 2.34, 1.5, -1.36]
+    robot_world.diagram.GetInputPort("robot_command").FixValue(context, RobotCommand(goal, np.zeros(len(q))))
+    Simulator(robot_world.diagram, context).AdvanceTo(2.0)
+    assert np.max(np.abs(plant.GetPositions(plant_context, robot)[arm] - goal[arm])) < 0.02
 
 
 def test_the_cup_seals_only_on_a_surface_in_front_of_it(robot_world):
