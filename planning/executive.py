@@ -580,6 +580,12 @@ class Executive:
             path = np.vstack([path, path[-1] + overshoot * end_dir / np.linalg.norm(end_dir)])
             body, axes = np.vstack([body, body[-1]]), np.vstack([axes, axes[-1]])
         s = _arc_length(path)
+
+        def push_toward(q_ref: np.ndarray, target: np.ndarray, axis: np.ndarray) -> None:
+            self._send(q_ref, np.zeros(self.n), cup_target=target, pull_dir=np.array([1.0, 0, 0]), cup_axis=axis,
+                       k_along=700.0, k_across=700.0, f_max=35.0)
+            self._step()
+
         t0 = self.now()
         while True:
             along = min((self.now() - t0) * c.restore_speed, s[-1])
@@ -587,16 +593,12 @@ class Executive:
             q_ref[self.body] = _along(s, body, along)
             # The cup turns back as it turned on the way out: a cup held at one angle meets a door turning
             # under it with its gripper (a fridge door stuck 12 degrees short, 63 N on the cup).
-            self._send(q_ref, np.zeros(self.n), cup_target=_along(s, path, along), pull_dir=np.array([1.0, 0, 0]),
-                       cup_axis=_along(s, axes, along), k_along=700.0, k_across=700.0, f_max=35.0)
-            self._step()
+            push_toward(q_ref, _along(s, path, along), _along(s, axes, along))
             if (self.now() - t0) * c.restore_speed > s[-1] + 0.05:
                 break
         t1 = self.now()
         while self.now() - t1 < ease_s:
-            self._send(q_ref, np.zeros(self.n), cup_target=start, pull_dir=np.array([1.0, 0, 0]), cup_axis=axes[-1],
-                       k_along=700.0, k_across=700.0, f_max=35.0)
-            self._step()
+            push_toward(q_ref, start, axes[-1])
         self.q_ref = q_ref
 
     def record(self, rec: PullRecord) -> np.ndarray:
@@ -759,13 +761,11 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     src_cloud = src_cloud.voxel_down_sample(0.005)
     src, src_n = np.asarray(src_cloud.points), _unit(np.asarray(src_cloud.normals))
     tgt = _cloud(target)
-    facing = None
     if target_normals is not None:
         tgt.normals = o3d.utility.Vector3dVector(np.asarray(target_normals, float))
-        tgt = tgt.voxel_down_sample(0.005)
-        facing = _unit(np.asarray(tgt.normals))  # the oriented normals (averaged per voxel); the fitted ones below have no side
-    else:
-        tgt = tgt.voxel_down_sample(0.005)
+    tgt = tgt.voxel_down_sample(0.005)
+    # The oriented normals (averaged per voxel); the fitted ones below have no side.
+    facing = _unit(np.asarray(tgt.normals)) if target_normals is not None else None
     tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(NORMAL_KNN))
     points, normals = np.asarray(tgt.points), np.asarray(tgt.normals)
     use_normals = facing is not None and source_normals is not None
