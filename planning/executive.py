@@ -37,6 +37,9 @@ WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
 GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
 MAX_SHIFT, MAX_YAW_DEG = 0.3, 5.0  # m, deg: far beyond the odometry's 3 cm and 1 degree (several sigma, about the world origin)
 ICP_ITERATIONS = 30  # at most, Gauss-Newton steps per correspondence distance (each stops once a step is under 1e-4)
+# m: a voxel's residual against the odometry prior of a localisation. Far above the sensor's 3 mm because a
+# view's points are far from independent: at 3 mm a flat cabinet front slid the base 7-17 cm along itself.
+PRIOR_RESIDUAL_SIGMA = 0.03
 REGISTER_ROUNDS = 2  # an opened state's registrations to C0 run ICP twice, the second from the first's result (more rounds wandered on a fridge)
 REGISTER_VOXEL = 0.01  # m: the opened state's views are thinned to this before their registrations
 NORMAL_KNN = 20  # neighbours for the registrations' normals
@@ -502,7 +505,8 @@ class Executive:
     def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief."""
         view = self.capture()
-        T = register(self._comparable(view.points, c0, moved), _unmoved(c0.points, moved))  # believed frame -> C0's frame
+        T = register(self._comparable(view.points, c0, moved), _unmoved(c0.points, moved),  # believed frame -> C0's frame
+                     prior_sigma=self.drift_sigma, pivot=self.q()[self.base])
         self.E = self.E @ np.linalg.inv(T)
         self.q_ref[self.base] = _moved_base(T, self.q_ref[self.base])
 
@@ -746,7 +750,8 @@ class Executive:
 
 
 def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06, source_normals: np.ndarray | None = None,
-             target_normals: np.ndarray | None = None) -> np.ndarray:
+             target_normals: np.ndarray | None = None, prior_sigma: np.ndarray | None = None,
+             pivot: np.ndarray | None = None) -> np.ndarray:
     """Point-to-plane ICP of ``source`` onto ``target`` in the base's three degrees of freedom (x, y, yaw):
     4x4. Hand-written because Open3D's ICP solves for all six: on a view of one fridge door its fine stages
     tilted the cloud by a degree, and that tilt times the door's height came back as 3 to 10 cm of slide once
@@ -754,7 +759,9 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     ``max_distance``. With both clouds' normals (oriented toward their cameras), pairs facing more than
     NORMAL_AGREE_DEG apart are dropped. A result beyond what odometry can be off (MAX_SHIFT, MAX_YAW_DEG) is
     ICP sliding along a box's faces, and the identity is returned instead (an opened microwave's scan came
-    back turned by 25 degrees)."""
+    back turned by 25 degrees). ``prior_sigma`` (x, y, yaw of the base standing at ``pivot``): the
+    odometry's spread as a Gaussian prior on the correction (against residuals of PRIOR_RESIDUAL_SIGMA), so a
+    direction the clouds leave free (along a flat front) stays where odometry put it."""
     src_cloud = _cloud(source)
     if source_normals is not None:
         src_cloud.normals = o3d.utility.Vector3dVector(np.asarray(source_normals, float))
@@ -772,6 +779,7 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     tree = cKDTree(points)
     centre = src.mean(0)  # turning about the cloud's own centre keeps the yaw and the shift apart
     x = np.zeros(3)
+    prior = np.zeros((3, 3)) if prior_sigma is None else _prior_information(prior_sigma, centre[:2] - pivot[:2]) * PRIOR_RESIDUAL_SIGMA**2
     for dist in (max_distance, max_distance / 3, max_distance / 6, max_distance / 12):  # stopped at a third, side views came out a degree off
         for _ in range(ICP_ITERATIONS):
             p = _turned(src - centre, x)
@@ -785,7 +793,7 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
             r = np.sum((p + centre - points[j[ok]]) * n, axis=1)
             J = np.column_stack([n[:, 0], n[:, 1], (p[:, 0] - x[0]) * n[:, 1] - (p[:, 1] - x[1]) * n[:, 0]])
             w = 1.0 / np.maximum(np.abs(r) / (dist / 3), 1.0)
-            step = -np.linalg.solve(J.T @ (J * w[:, None]) + 1e-9 * np.eye(3), J.T @ (w * r))
+            step = -np.linalg.solve(J.T @ (J * w[:, None]) + prior + 1e-9 * np.eye(3), J.T @ (w * r) + prior @ x)
             x += step
             if np.linalg.norm(step) < 1e-4:
                 break
@@ -794,6 +802,14 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     if np.linalg.norm(T[:2, 3]) > MAX_SHIFT or abs(np.degrees(x[2])) > MAX_YAW_DEG:
         return np.eye(4)
     return T
+
+
+def _prior_information(sigma: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """The information matrix of a base pose prior (sigma: x, y, yaw) in ``register``'s parameters, which turn
+    about the cloud's centre lying ``d`` from the base: the centre's shift is the base's plus yaw times d turned."""
+    A = np.array([[1.0, 0.0, -d[1]], [0.0, 1.0, d[0]], [0.0, 0.0, 1.0]])  # register's x = A (base's x, y, yaw)
+    A_inv = np.linalg.inv(A)
+    return A_inv.T @ np.diag(1.0 / np.asarray(sigma, float) ** 2) @ A_inv
 
 
 def _rounds(step_of: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:

@@ -1,3 +1,5 @@
+from pathlib import Path
+
 import numpy as np
 import pytest
 from pydrake.multibody.parsing import Parser
@@ -95,6 +97,18 @@ def test_registration_recovers_a_planar_pose_error(scanner_of):
     T = register(moved, scan.points)
     back = T @ truth
     assert np.linalg.norm(back[:2, 3]) < 0.004 and abs(np.arctan2(back[1, 0], back[0, 0])) < np.deg2rad(0.3)
+
+
+def test_localisation_on_a_flat_front_stays_where_odometry_put_it():
+    # A close head view of a cabinet's front and the C0 it localised on (storage seed 5, nested; mm): without the
+    # odometry prior the base slid 13 cm along the front (19 at full density, 7-17 in the run).
+    f = np.load(Path(__file__).parent / "fixtures" / "flat_front_localisation.npz")
+    view, c0 = f["view_mm"] / 1000.0, f["c0_mm"] / 1000.0
+    robot = RobotConfig()
+    sigma = np.array([robot.localisation_sigma_xy, robot.localisation_sigma_xy, np.deg2rad(robot.localisation_sigma_yaw_deg)])
+    T = register(view, c0, prior_sigma=sigma, pivot=f["base"])
+    error = f["E"] @ np.linalg.inv(T)  # the base's true pose error after the correction
+    assert np.linalg.norm(error[:2, 3]) < 0.02 and abs(np.arctan2(error[1, 0], error[0, 0])) < np.deg2rad(0.5)
 
 
 def test_registration_refuses_a_pose_jump_odometry_cannot_make(scanner_of):
