@@ -424,7 +424,7 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS:
         D = system.GetOutputPort("directions").Eval(sys_context)
         t_infer.append(time.perf_counter() - ti)
         n_hot = int(np.count_nonzero(I > config.selection.T_a))
-        if should_stop(I, config.selection):
+        if should_stop(I, config.selection, len(actions)):
             stop = f"terminated: Count(I > {config.selection.T_a}) = {n_hot} < {config.selection.T_c}"
             break
         i = best_candidate(pts, I, failed, config.selection)

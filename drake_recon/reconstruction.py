@@ -205,7 +205,7 @@ class Loop:
         I, D = self.perception.interactability(self.to_norm(pts), nrm)
         n_hot = int(np.count_nonzero(I > self.loop.selection.T_a))
         eye = self.to_norm(self.c0.camera_poses[0][:3, 3])
-        if should_stop(I, self.loop.selection):
+        if should_stop(I, self.loop.selection, k):
             why = f"terminated: Count(I > {self.loop.selection.T_a:.2f}) = {n_hot} < {self.loop.selection.T_c}"
             # The map the loop stopped on, for the report: why no (further) part was tried.
             interactability_picture(self.to_norm(pts), I, None, None, eye, self.out / "final_map.png", f"I{k}, the loop stopped: {why}")

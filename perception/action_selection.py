@@ -1,8 +1,8 @@
 """Action selection and termination from the interactability map (the paper's steps 3 and 10).
 
 Highest I first; a failed pull drops every candidate within r of its point; a reconstructed
-part's points are masked out before the map is computed again; the loop stops when
-Count(I > T_a) < T_c. All three figures are configuration (the paper's by default).
+part's points are masked out before the map is computed again; the loop stops after an
+iteration when Count(I > T_a) < T_c. All three figures are configuration (the paper's by default).
 """
 
 from __future__ import annotations
@@ -21,8 +21,10 @@ class SelectionConfig:
     r: float = PAPER.r  # m
 
 
-def should_stop(I: np.ndarray, config: SelectionConfig) -> bool:
-    return int(np.count_nonzero(I > config.T_a)) < config.T_c
+def should_stop(I: np.ndarray, config: SelectionConfig, n_actions: int) -> bool:
+    """The paper's test (step 10), which follows an iteration's update: the first map always gets its best
+    pull, so a part whose map peaks just under T_a is still tried once (a trash can's lid at 0.34-0.39, T_a 0.40)."""
+    return n_actions > 0 and int(np.count_nonzero(I > config.T_a)) < config.T_c
 
 
 def best_candidate(points: np.ndarray, I: np.ndarray, failed: list[np.ndarray], config: SelectionConfig) -> int | None:

@@ -66,7 +66,8 @@ def test_selection_drops_near_failures_and_terminates():
     assert best_candidate(pts, I, [], cfg) == 0
     assert best_candidate(pts, I, [pts[0]], cfg) == 2  # the second lies within r = 0.05 m of the failure
     assert best_candidate(pts, I, [pts[0], pts[2]], cfg) is None
-    assert should_stop(np.full(29, 0.9), cfg) and not should_stop(np.full(30, 0.9), cfg)
+    assert should_stop(np.full(29, 0.9), cfg, 1) and not should_stop(np.full(30, 0.9), cfg, 1)
+    assert not should_stop(np.zeros(100), cfg, 0)  # the first map always gets its best pull
 
 
 @pytest.fixture(scope="module")
