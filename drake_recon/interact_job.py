@@ -28,7 +28,7 @@ from drake_recon.pictures import interactability_picture
 from drake_recon.objects.ground_truth import GroundTruth, PartTruth
 from drake_recon.objects.source import ObjectSource
 from drake_recon.world import LOOP_TIME_STEP, Scenario, World, build_world
-from perception.action_selection import SelectionConfig, best_candidate, should_stop
+from perception.action_selection import SelectionConfig, best_candidate, hot_count, should_stop
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
 from perception.interaction_rules import rule_labels, sealable
@@ -423,9 +423,9 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS:
         I = system.GetOutputPort("interactability").Eval(sys_context)
         D = system.GetOutputPort("directions").Eval(sys_context)
         t_infer.append(time.perf_counter() - ti)
-        n_hot = int(np.count_nonzero(I > config.selection.T_a))
-        if should_stop(I, config.selection, len(actions)):
-            stop = f"terminated: Count(I > {config.selection.T_a}) = {n_hot} < {config.selection.T_c}"
+        n_hot = hot_count(pts, I, failed, config.selection)
+        if should_stop(n_hot, config.selection, len(actions)):
+            stop = f"terminated: Count(I > {config.selection.T_a}) = {n_hot} < {config.selection.T_c} (candidates left)"
             break
         i = best_candidate(pts, I, failed, config.selection)
         if i is None:

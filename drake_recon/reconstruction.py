@@ -20,7 +20,7 @@ from drake_recon.evaluation import Truth
 from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _drop_near, _jsonable, execute, oracle_actions
 from drake_recon.metrics import mean_iou, segmentation_accuracy
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
-from perception.action_selection import best_candidate, should_stop
+from perception.action_selection import best_candidate, hot_count, should_stop
 from perception.cloud_update import Cloud, masked_exterior, opened_amount, part_cloud, update_static
 from perception.completion_net import CompletionNet
 from perception.interaction_net import InteractionNet
@@ -203,14 +203,15 @@ class Loop:
         idx = farthest_point_indices(cloud.points, PAPER.n_points, self.rng)
         pts, nrm = cloud.points[idx], cloud.normals[idx]
         I, D = self.perception.interactability(self.to_norm(pts), nrm)
-        n_hot = int(np.count_nonzero(I > self.loop.selection.T_a))
+        failed = [np.asarray(p) for p in state.failed]
+        n_hot = hot_count(pts, I, failed, self.loop.selection)
         eye = self.to_norm(self.c0.camera_poses[0][:3, 3])
-        if should_stop(I, self.loop.selection, k):
-            why = f"terminated: Count(I > {self.loop.selection.T_a:.2f}) = {n_hot} < {self.loop.selection.T_c}"
+        if should_stop(n_hot, self.loop.selection, k):
+            why = f"terminated: Count(I > {self.loop.selection.T_a:.2f}) = {n_hot} < {self.loop.selection.T_c} (candidates left)"
             # The map the loop stopped on, for the report: why no (further) part was tried.
             interactability_picture(self.to_norm(pts), I, None, None, eye, self.out / "final_map.png", f"I{k}, the loop stopped: {why}")
             return None, why
-        i = best_candidate(pts, I, [np.asarray(p) for p in state.failed], self.loop.selection)
+        i = best_candidate(pts, I, failed, self.loop.selection)
         if i is None:
             return None, "no candidate left"
         action = Action(pts[i], D[i] / np.linalg.norm(D[i]), float(I[i]), nrm[i].astype(float))

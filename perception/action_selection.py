@@ -2,7 +2,7 @@
 
 Highest I first; a failed pull drops every candidate within r of its point; a reconstructed
 part's points are masked out before the map is computed again; the loop stops after an
-iteration when Count(I > T_a) < T_c. All three figures are configuration (the paper's by default).
+iteration when Count(I > T_a) < T_c over the candidates left. All three figures are configuration (the paper's by default).
 """
 
 from __future__ import annotations
@@ -21,15 +21,27 @@ class SelectionConfig:
     r: float = PAPER.r  # m
 
 
-def should_stop(I: np.ndarray, config: SelectionConfig, n_actions: int) -> bool:
+def live(points: np.ndarray, failed: list[np.ndarray], config: SelectionConfig) -> np.ndarray:
+    """The candidates left: points farther than r from every failed pull."""
+    ok = np.ones(len(points), bool)
+    for p in failed:
+        ok &= np.linalg.norm(points - p, axis=1) > config.r
+    return ok
+
+
+def hot_count(points: np.ndarray, I: np.ndarray, failed: list[np.ndarray], config: SelectionConfig) -> int:
+    """Count(I > T_a) over the candidates left: a failed pull's neighbours are no candidates any more, so they
+    leave the count too (counted, a microwave's panel beside its door drew 14 failed pulls, the last at I = 0.08)."""
+    return int(np.count_nonzero((I > config.T_a) & live(points, failed, config)))
+
+
+def should_stop(n_hot: int, config: SelectionConfig, n_actions: int) -> bool:
     """The paper's test (step 10), which follows an iteration's update: the first map always gets its best
     pull, so a part whose map peaks just under T_a is still tried once (a trash can's lid at 0.34-0.39, T_a 0.40)."""
-    return n_actions > 0 and int(np.count_nonzero(I > config.T_a)) < config.T_c
+    return n_actions > 0 and n_hot < config.T_c
 
 
 def best_candidate(points: np.ndarray, I: np.ndarray, failed: list[np.ndarray], config: SelectionConfig) -> int | None:
     """Index of the highest-I point farther than r from every failed pull, or None when none is left."""
-    ok = I > 0
-    for p in failed:
-        ok &= np.linalg.norm(points - p, axis=1) > config.r
+    ok = (I > 0) & live(points, failed, config)
     return int(np.flatnonzero(ok)[np.argmax(I[ok])]) if ok.any() else None
