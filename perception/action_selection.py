@@ -2,7 +2,8 @@
 
 Highest I first; a failed pull drops every candidate within r of its point; a reconstructed
 part's points are masked out before the map is computed again; the loop stops after an
-iteration when Count(I > T_a) < T_c over the candidates left. All three figures are configuration (the paper's by default).
+iteration when Count(I > T_a) < T_c over the candidates left. All three figures are
+configuration (the paper's by default).
 """
 
 from __future__ import annotations

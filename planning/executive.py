@@ -37,7 +37,7 @@ WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
 GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
 MAX_SHIFT, MAX_YAW_DEG = 0.3, 5.0  # m, deg: far beyond the odometry's 3 cm and 1 degree (several sigma, about the world origin)
 ICP_ITERATIONS = 30  # at most, Gauss-Newton steps per correspondence distance (each stops once a step is under 1e-4)
-# m: a voxel's residual against the odometry prior of a localisation. Far above the sensor's 3 mm because a
+# m: a voxel's residual against a registration's odometry prior. Far above the sensor's 3 mm because a
 # view's points are far from independent: at 3 mm a flat cabinet front slid the base 7-17 cm along itself.
 PRIOR_RESIDUAL_SIGMA = 0.03
 REGISTER_ROUNDS = 2  # an opened state's registrations to C0 run ICP twice, the second from the first's result (more rounds wandered on a fridge)
@@ -505,15 +505,16 @@ class Executive:
 
     def odometry_prior(self, view: View) -> dict:
         """``register``'s prior for a view's base pose error: the odometry's spread about the head camera (within
-        0.2 m of the base's centre). Every registration here corrects a base's odometry error; on flat faces
-        (a cabinet's front, a fridge's sides) the clouds alone slid 7-23 cm along them. A restarted
-        registration (``_rounds``) holds each round's step to it."""
+        0.2 m of the base's centre). Every registration here corrects a base's odometry error; without it a
+        cabinet's flat front slid the localisations 7-17 cm along it, and a fridge's opened views came out
+        18-23 cm off. A restarted registration (``_rounds``) holds each round's step to it."""
         return {"prior_sigma": self.drift_sigma, "pivot": view.X_WC[:2, 3]}
 
     def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief."""
         view = self.capture()
-        T = register(self._comparable(view.points, c0, moved), _unmoved(c0.points, moved), **self.odometry_prior(view))  # believed frame -> C0's frame
+        # believed frame -> C0's frame
+        T = register(self._comparable(view.points, c0, moved), _unmoved(c0.points, moved), **self.odometry_prior(view))
         self.E = self.E @ np.linalg.inv(T)
         self.q_ref[self.base] = _moved_base(T, self.q_ref[self.base])
 
