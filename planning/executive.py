@@ -37,7 +37,7 @@ WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
 GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
 MAX_SHIFT, MAX_YAW_DEG = 0.3, 5.0  # m, deg: far beyond the odometry's 3 cm and 1 degree (several sigma, about the world origin)
 ICP_ITERATIONS = 30  # at most, Gauss-Newton steps per correspondence distance (each stops once a step is under 1e-4)
-# m: a voxel's residual against a registration's odometry prior. Far above the sensor's 3 mm because a
+# m: a voxel's residual against the odometry prior of a localisation. Far above the sensor's 3 mm because a
 # view's points are far from independent: at 3 mm a flat cabinet front slid the base 7-17 cm along itself.
 PRIOR_RESIDUAL_SIGMA = 0.03
 REGISTER_ROUNDS = 2  # an opened state's registrations to C0 run ICP twice, the second from the first's result (more rounds wandered on a fridge)
@@ -467,7 +467,7 @@ class Executive:
         for X in self.scanner.side_views(first.points, first.X_WC):
             if self.drive_to_view(X[:3, 3], center):  # fuse the views the robot could take
                 side.append(self.capture())
-        views = [first] + [_moved_view(v, register(v.points, first.points, **self.odometry_prior(v))) for v in side]
+        views = [first] + [_moved_view(v, register(v.points, first.points)) for v in side]
         if c0 is not None:
             views = self.registered_to(c0, moved, views)
         return self.scanner.fuse(self.context, views, self.rng, n_points)
@@ -486,35 +486,27 @@ class Executive:
         # Each view thinned to REGISTER_VOXEL first: its 40,000 to 140,000 points took half a minute a scan.
         thin = [np.asarray(_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points) for v in views]
         together = self._comparable(np.concatenate(thin), c0, moved)
-        T0 = _rounds(lambda T: register(_apply(T, together), _unmoved(c0.points, moved), **self.odometry_prior(views[0])))
+        T0 = _rounds(lambda T: register(_apply(T, together), _unmoved(c0.points, moved)))
         with_normals = [(_apply(T0, p), normals_toward(p, v.X_WC[:3, 3], NORMAL_KNN) @ T0[:3, :3].T) for p, v in zip(thin, views)]
         target, target_normals = _unmoved(c0.points, moved), _unmoved(c0.normals, moved, c0.points)
         Ts, placed = [], []
-        for (p, n), view in zip(with_normals[1:], views[1:]):
+        for p, n in with_normals[1:]:
             source, source_normals = _unmoved(p, moved), _unmoved(n, moved, p)
             T = _rounds(lambda T: register(_apply(T, source), target, source_normals=source_normals @ T[:3, :3].T,
-                                           target_normals=target_normals, **self.odometry_prior(view)))
+                                           target_normals=target_normals))
             Ts.append(T @ T0)
             placed.append((_apply(T, p), n @ T[:3, :3].T))  # the whole view: its open part is the first view's too
         p, n = with_normals[0]
         target = np.concatenate([target, *(q for q, _ in placed)])
         target_normals = np.concatenate([target_normals, *(qn for _, qn in placed)])
-        T = _rounds(lambda T: register(_apply(T, p), target, source_normals=n @ T[:3, :3].T, target_normals=target_normals,
-                                       **self.odometry_prior(views[0])))
+        T = _rounds(lambda T: register(_apply(T, p), target, source_normals=n @ T[:3, :3].T, target_normals=target_normals))
         return [_moved_view(view, T_view) for view, T_view in zip(views, [T @ T0, *Ts])]
-
-    def odometry_prior(self, view: View) -> dict:
-        """``register``'s prior for a view's base pose error: the odometry's spread about the head camera (within
-        0.2 m of the base's centre). Every registration here corrects a base's odometry error; without it a
-        cabinet's flat front slid the localisations 7-17 cm along it, and a fridge's opened views came out
-        18-23 cm off. A restarted registration (``_rounds``) holds each round's step to it."""
-        return {"prior_sigma": self.drift_sigma, "pivot": view.X_WC[:2, 3]}
 
     def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief."""
         view = self.capture()
-        # believed frame -> C0's frame
-        T = register(self._comparable(view.points, c0, moved), _unmoved(c0.points, moved), **self.odometry_prior(view))
+        T = register(self._comparable(view.points, c0, moved), _unmoved(c0.points, moved),  # believed frame -> C0's frame
+                     prior_sigma=self.drift_sigma, pivot=self.q()[self.base])
         self.E = self.E @ np.linalg.inv(T)
         self.q_ref[self.base] = _moved_base(T, self.q_ref[self.base])
 
