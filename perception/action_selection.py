@@ -38,7 +38,8 @@ def hot_count(points: np.ndarray, I: np.ndarray, failed: list[np.ndarray], confi
 
 def should_stop(n_hot: int, config: SelectionConfig, n_actions: int) -> bool:
     """The paper's test (step 10), which follows an iteration's update: the first map always gets its best
-    pull, so a part whose map peaks just under T_a is still tried once (a trash can's lid at 0.34-0.39, T_a 0.40)."""
+    pull, so a part whose map stays under T_a is still tried once (both test trash cans' maps peaked at 0.09 on
+    their lids, T_a 0.40)."""
     return n_actions > 0 and n_hot < config.T_c
 
 
