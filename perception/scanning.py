@@ -161,13 +161,17 @@ class Scanner:
         p_C = np.column_stack([(u - cx) * z / fx, (v - cy) * z / fy, z])
         return p_C @ X_WC[:3, :3].T + X_WC[:3, 3]
 
-    def hidden_at_rest(self, points: np.ndarray, c0: Scan, margin: float = HIDDEN_MARGIN) -> np.ndarray:
+    def hidden_at_rest(self, points: np.ndarray, c0: Scan, normals: np.ndarray | None = None,
+                       margin: float = HIDDEN_MARGIN) -> np.ndarray:
         """Points that C0's own surface hid from every one of C0's cameras that had a surface on their
         line of sight: what opening a part revealed (an interior, a drawer behind a door), which C0 has
         no counterpart for. Judged per camera on a coarse depth buffer of C0's points (C0 is sparse),
         each cell's margin widened by how obliquely the camera saw its nearest face: across a cell, a
         face seen at a grazing angle spans decimetres of depth (with a fixed margin, 40 % of the static
-        faces an opened scan saw passed for hidden)."""
+        faces an opened scan saw passed for hidden). With the points' ``normals`` (turned toward the
+        camera that saw them), a camera the face turns away from did not see it however near C0's
+        surface it lies: the inner face of a fridge's side wall, seen through the opened door 7 cm
+        inside the outer face a side camera saw at a grazing angle, passed for seen without them."""
         (fx, cx), (fy, cy) = self._K / HIDDEN_PIXEL
         w, h = int(2 * cx) + 1, int(2 * cy) + 1
         votes = np.zeros((2, len(points)), int)  # views that hid the point, views that saw it
@@ -191,8 +195,9 @@ class Scanner:
             cell = np.maximum(k, 0)
             seen = (k >= 0) & np.isfinite(nearest[cell])
             behind = z > nearest[cell] + allowed[cell]
+            facing = np.ones(len(points), bool) if normals is None else np.einsum("ij,ij->i", normals, X_WC[:3, 3] - points) > 0.0
             votes[0] += seen & behind
-            votes[1] += seen & ~behind
+            votes[1] += seen & ~behind & facing
         return (votes[0] > 0) & (votes[1] == 0)
 
     # --- the paper's three views --------------------------------------------------------

@@ -440,14 +440,16 @@ class Executive:
                 return "no way back behind the part"
         return self.reach_from(q_back, point, approach, c_ref, fold=False)
 
-    def _comparable(self, points: np.ndarray, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None) -> np.ndarray:
+    def _comparable(self, points: np.ndarray, normals: np.ndarray | None, c0: Scan,
+                    moved: Callable[[np.ndarray], np.ndarray] | None) -> np.ndarray:
         """Of a view or scan taken after a part moved, the points C0 has a counterpart for: neither on
-        the moved part (``moved``) nor revealed by it (hidden at rest). A drawer behind an open door,
-        3 cm behind the front C0 saw, pulled the scan 6 to 11 cm toward it."""
+        the moved part (``moved``) nor revealed by it (hidden at rest, judged with the points' normals).
+        A drawer behind an open door, 3 cm behind the front C0 saw, pulled the scan 6 to 11 cm toward
+        it; a fridge's inner side wall drew it 5 cm onto the outer one."""
         if moved is None:
             return points
         keep = ~moved(points)
-        keep[keep] = ~self.scanner.hidden_at_rest(points[keep], c0)
+        keep[keep] = ~self.scanner.hidden_at_rest(points[keep], c0, normals[keep])
         return points[keep]
 
     def scan_object(self, n_points: int | None = None, look: bool = True, c0: Scan | None = None,
@@ -485,9 +487,10 @@ class Executive:
         32 (77) all together only and 38 (137) one by one only (those two on the unthinned views)."""
         # Each view thinned to REGISTER_VOXEL first: its 40,000 to 140,000 points took half a minute a scan.
         thin = [np.asarray(_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points) for v in views]
-        together = self._comparable(np.concatenate(thin), c0, moved)
+        thin_normals = [normals_toward(p, v.X_WC[:3, 3], NORMAL_KNN) for p, v in zip(thin, views)]
+        together = self._comparable(np.concatenate(thin), np.concatenate(thin_normals), c0, moved)
         T0 = _rounds(lambda T: register(_apply(T, together), _unmoved(c0.points, moved)))
-        with_normals = [(_apply(T0, p), normals_toward(p, v.X_WC[:3, 3], NORMAL_KNN) @ T0[:3, :3].T) for p, v in zip(thin, views)]
+        with_normals = [(_apply(T0, p), n @ T0[:3, :3].T) for p, n in zip(thin, thin_normals)]
         target, target_normals = _unmoved(c0.points, moved), _unmoved(c0.normals, moved, c0.points)
         Ts, placed = [], []
         for p, n in with_normals[1:]:
@@ -505,7 +508,8 @@ class Executive:
     def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief."""
         view = self.capture()
-        T = register(self._comparable(view.points, c0, moved), _unmoved(c0.points, moved),  # believed frame -> C0's frame
+        normals = None if moved is None else normals_toward(view.points, view.X_WC[:3, 3], NORMAL_KNN)
+        T = register(self._comparable(view.points, normals, c0, moved), _unmoved(c0.points, moved),  # believed frame -> C0's frame
                      prior_sigma=self.drift_sigma, pivot=self.q()[self.base])
         self.E = self.E @ np.linalg.inv(T)
         self.q_ref[self.base] = _moved_base(T, self.q_ref[self.base])

@@ -137,6 +137,21 @@ def test_what_an_opening_revealed_is_hidden_at_rest(scanner_of):
     assert scanner.hidden_at_rest(c0.points, c0).mean() < 0.03  # faces behind a handle (0.01)
 
 
+def test_a_fridges_inner_side_walls_seen_through_its_door_are_hidden_at_rest(scanner_of):
+    # A side camera saw the outer face of each side wall at a grazing angle, so the inner face 7 cm
+    # behind it lies within that cell's depth slack; only its normal, turned away from that camera, tells.
+    scanner = scanner_of("refrigerator", 0)
+    c0, _ = scan_with(scanner, {})
+    c1, _ = scan_with(scanner, {"door_0": 1.0}, seed=1)
+    across = np.abs(c1.normals @ scanner.world.X_WO[:3, 1]) > 0.9
+    inner_sides = c1.interior & across & (c1.part_ids != c1.part_names.index("door_0"))
+    assert inner_sides.sum() > 500
+    assert scanner.hidden_at_rest(c1.points[inner_sides], c0).mean() < 0.9  # without the normals (0.86)
+    assert scanner.hidden_at_rest(c1.points[inner_sides], c0, c1.normals[inner_sides]).mean() > 0.97  # 0.99
+    door = c1.part_ids == c1.part_names.index("door_0")
+    assert scanner.hidden_at_rest(c1.points[door], c0, c1.normals[door]).mean() < 0.02  # the open door stands in front (0.005)
+
+
 def test_a_views_registration_error_is_measured_through_its_noise(scanner_of):
     scanner = scanner_of("storage", 4)
     view = scanner.render(scanner.world.diagram.CreateDefaultContext(), scanner.front_view(), np.random.default_rng(0))
