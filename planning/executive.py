@@ -446,13 +446,13 @@ class Executive:
     def _comparable(self, points: np.ndarray, normals: np.ndarray | None, c0: Scan,
                     moved: Callable[[np.ndarray], np.ndarray] | None) -> np.ndarray:
         """Of a view or scan taken after a part moved, the points C0 has a counterpart for: neither on
-        the moved part (``moved``) nor revealed by it (hidden at rest, judged with the points' normals).
+        the moved part (``moved``) nor revealed by it (hidden at rest, judged with the points' normals if given).
         A drawer behind an open door, 3 cm behind the front C0 saw, pulled the scan 6 to 11 cm toward
         it; a fridge's inner side wall drew it 5 cm onto the outer one."""
         if moved is None:
             return points
         keep = ~moved(points)
-        keep[keep] = ~self.scanner.hidden_at_rest(points[keep], c0, normals[keep])
+        keep[keep] = ~self.scanner.hidden_at_rest(points[keep], c0, None if normals is None else normals[keep])
         return points[keep]
 
     def scan_object(self, n_points: int | None = None, look: bool = True, c0: Scan | None = None,
@@ -525,8 +525,10 @@ class Executive:
     def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief."""
         view = self.capture()
-        normals = None if moved is None else normals_toward(view.points, view.X_WC[:3, 3], NORMAL_KNN)
-        T = register(self._comparable(view.points, normals, c0, moved), _unmoved(c0.points, moved),  # believed frame -> C0's frame
+        # The hidden test without normals: a cabinet's inner side wall seen through its open door, 2 cm inside the
+        # outer face, then stays in, and its length holds the yaw (left out, storage seed 10 nested ended 0.8
+        # degrees off, not 0.4, and missed its inner drawer); a fridge's 7 cm wall was left 1 degree off either way.
+        T = register(self._comparable(view.points, None, c0, moved), _unmoved(c0.points, moved),  # believed frame -> C0's frame
                      prior_sigma=self.drift_sigma, pivot=self.q()[self.base])
         self.E = self.E @ np.linalg.inv(T)
         self.q_ref[self.base] = _moved_base(T, self.q_ref[self.base])
