@@ -44,9 +44,6 @@ REGISTER_ROUNDS = 2  # an opened state's registrations to C0 run ICP twice, the 
 REGISTER_VOXEL = 0.01  # m: the opened state's views are thinned to this before their registrations
 NORMAL_KNN = 20  # neighbours for the registrations' normals
 NORMAL_AGREE_DEG = 60.0  # registration pairs facing farther apart are different faces (an inner wall behind an outer one)
-# An opened state's view registered to C0 with fewer of its comparable points than this within AGREE_DISTANCE of C0
-# failed (views 20-23 cm off kept 1-31 %, views within 4 cm 70-100 %).
-AGREE_SHARE, AGREE_DISTANCE = 0.5, 0.02
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
 FOLLOW_NO_FURTHER = "the robot can follow the fitted motion no further"
@@ -485,8 +482,7 @@ class Executive:
         and goes to C0 on its own (the moved part left out, pairs facing apart dropped: an inner wall seen
         through the opening lies a wall's thickness behind the outer face C0 saw, facing the other way);
         the first view looks into the opening and shares little with C0, so it goes to C0 plus the side
-        views, which saw the same open part and interior. A view that ends off C0 (``_agrees``) is left out,
-        or, the first, keeps the first step's result. On one pull each of an oven, two dishwashers,
+        views, which saw the same open part and interior. On one pull each of an oven, two dishwashers,
         a microwave, two fridges and a table the views ended 3.6 mm off on average (largest 16), against
         32 (77) all together only and 38 (137) one by one only (those two on the unthinned views)."""
         # Each view thinned to REGISTER_VOXEL first: its 40,000 to 140,000 points took half a minute a scan.
@@ -501,26 +497,13 @@ class Executive:
             source, source_normals = _unmoved(p, moved), _unmoved(n, moved, p)
             T = _rounds(lambda T: register(_apply(T, source), target, source_normals=source_normals @ T[:3, :3].T,
                                            target_normals=target_normals))
-            if self._agrees(_apply(T, p), n @ T[:3, :3].T, c0, moved):
-                Ts.append(T @ T0)
-                placed.append((_apply(T, p), n @ T[:3, :3].T))  # the whole view: its open part is the first view's too
-            else:  # left out of the scan: a side view 19 cm off drew the first view 23 cm off with it
-                Ts.append(None)
+            Ts.append(T @ T0)
+            placed.append((_apply(T, p), n @ T[:3, :3].T))  # the whole view: its open part is the first view's too
         p, n = with_normals[0]
         target = np.concatenate([target, *(q for q, _ in placed)])
         target_normals = np.concatenate([target_normals, *(qn for _, qn in placed)])
         T = _rounds(lambda T: register(_apply(T, p), target, source_normals=n @ T[:3, :3].T, target_normals=target_normals))
-        if not self._agrees(_apply(T, p), n @ T[:3, :3].T, c0, moved):
-            T = np.eye(4)  # the first view keeps T0: it holds the opening, which the scan cannot do without
-        return [_moved_view(view, T_view) for view, T_view in zip(views, [T @ T0, *Ts]) if T_view is not None]
-
-    def _agrees(self, points: np.ndarray, normals: np.ndarray, c0: Scan, moved: Callable[[np.ndarray], np.ndarray]) -> bool:
-        """Whether a registered view of an opened state lies on C0 where the two can be compared."""
-        comparable = self._comparable(points, normals, c0, moved)
-        if not len(comparable):
-            return False
-        d, _ = cKDTree(_unmoved(c0.points, moved)).query(comparable, distance_upper_bound=AGREE_DISTANCE)
-        return bool(np.mean(np.isfinite(d)) >= AGREE_SHARE)
+        return [_moved_view(view, T_view) for view, T_view in zip(views, [T @ T0, *Ts])]
 
     def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief."""

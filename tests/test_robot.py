@@ -2,7 +2,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
 from pydrake.multibody.parsing import Parser
 from pydrake.multibody.plant import MultibodyPlant
 from pydrake.systems.analysis import Simulator
@@ -10,10 +9,9 @@ from pydrake.systems.analysis import Simulator
 from drake_recon.robot import ARM_JOINTS, FETCH_SDF, RobotConfig
 from drake_recon.world import Scenario, build_world
 from planning.control import RobotCommand
-from planning.executive import Executive, _moved_view, _planar, register
+from planning.executive import _planar, register
 from planning.scene import PlanningScene
 from conftest import scan_with
-from perception.scanning import view_error_mm
 
 
 @pytest.fixture(scope="module")
@@ -111,26 +109,6 @@ def test_localisation_on_a_flat_front_stays_where_odometry_put_it():
     T = register(view, c0, prior_sigma=sigma, pivot=f["base"])
     error = f["E"] @ np.linalg.inv(T)  # the base's true pose error after the correction
     assert np.linalg.norm(error[:2, 3]) < 0.02 and abs(np.arctan2(error[1, 0], error[0, 0])) < np.deg2rad(0.5)
-
-
-def test_an_opened_state_view_whose_registration_fails_is_left_out(scanner_of):
-    # A side view left 19 cm off (beyond ICP's reach on what it shares with C0) drew the first view 23 cm off with it.
-    scanner = scanner_of("refrigerator", 0)
-    c0, _ = scan_with(scanner, {})
-    context = scanner.world.diagram.CreateDefaultContext()
-    scanner.world.set_open_fractions(context, {"door_0": 1.0})
-    rng = np.random.default_rng(1)
-    first = scanner.render(context, scanner.front_view(), rng)
-    views = [first] + [scanner.render(context, X, rng) for X in scanner.side_views(first.points, scanner.front_view())]
-    door = c0.part_names.index("door_0")
-    on_door = cKDTree(np.concatenate([c0.points[c0.part_ids == door], *(v.clean[v.part_ids == door] for v in views)]))
-    moved = lambda p: on_door.query(p, distance_upper_bound=0.05)[0] < 0.05  # the fit's swept region, from the truth
-    exe = Executive.__new__(Executive)  # registered_to needs only the scanner
-    exe.scanner = scanner
-    assert len(exe.registered_to(c0, moved, views)) == 3
-    off = _planar(np.array([0.15, -0.12, np.deg2rad(3.0)]))
-    kept = exe.registered_to(c0, moved, [views[0], _moved_view(views[1], off), views[2]])
-    assert len(kept) == 2 and max(view_error_mm(v) for v in kept) < 15
 
 
 def test_registration_refuses_a_pose_jump_odometry_cannot_make(scanner_of):
