@@ -170,8 +170,8 @@ class Scanner:
         face seen at a grazing angle spans decimetres of depth (with a fixed margin, 40 % of the static
         faces an opened scan saw passed for hidden). With the points' ``normals`` (turned toward the
         camera that saw them), a camera the face turns away from did not see it however near C0's
-        surface it lies: the inner face of a fridge's side wall, seen through the opened door 7 cm
-        inside the outer face a side camera saw at a grazing angle, passed for seen without them."""
+        surface it lies: the inner face of a fridge's side wall, seen through the opened door a wall's
+        thickness (4-6 cm) inside the outer face a side camera saw at a grazing angle, passed for seen without them."""
         (fx, cx), (fy, cy) = self._K / HIDDEN_PIXEL
         w, h = int(2 * cx) + 1, int(2 * cy) + 1
         votes = np.zeros((2, len(points)), int)  # views that hid the point, views that saw it
@@ -195,7 +195,7 @@ class Scanner:
             cell = np.maximum(k, 0)
             seen = (k >= 0) & np.isfinite(nearest[cell])
             behind = z > nearest[cell] + allowed[cell]
-            facing = np.ones(len(points), bool) if normals is None else np.einsum("ij,ij->i", normals, X_WC[:3, 3] - points) > 0.0
+            facing = True if normals is None else np.einsum("ij,ij->i", normals, X_WC[:3, 3] - points) > 0.0
             votes[0] += seen & behind
             votes[1] += seen & ~behind & facing
         return (votes[0] > 0) & (votes[1] == 0)

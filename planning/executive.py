@@ -445,7 +445,7 @@ class Executive:
         """Of a view or scan taken after a part moved, the points C0 has a counterpart for: neither on
         the moved part (``moved``) nor revealed by it (hidden at rest, judged with the points' normals if given).
         A drawer behind an open door, 3 cm behind the front C0 saw, pulled the scan 6 to 11 cm toward
-        it; a fridge's inner side wall drew it 5 cm onto the outer one."""
+        it; a fridge's inner side walls drew the opened views 9-23 cm off."""
         if moved is None:
             return points
         keep = ~moved(points)
@@ -510,7 +510,7 @@ class Executive:
         view = self.capture()
         # The hidden test without normals: a cabinet's inner side wall seen through its open door, 2 cm inside the
         # outer face, then stays in, and its length holds the yaw (left out, storage seed 10 nested ended 0.8
-        # degrees off, not 0.4, and missed its inner drawer); a fridge's 7 cm wall was left 1 degree off either way.
+        # degrees off, not 0.4, and missed its inner drawer); a fridge's 4-6 cm wall was left 1 degree off either way.
         T = register(self._comparable(view.points, None, c0, moved), _unmoved(c0.points, moved),  # believed frame -> C0's frame
                      prior_sigma=self.drift_sigma, pivot=self.q()[self.base])
         self.E = self.E @ np.linalg.inv(T)

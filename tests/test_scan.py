@@ -138,8 +138,8 @@ def test_what_an_opening_revealed_is_hidden_at_rest(scanner_of):
 
 
 def test_a_fridges_inner_side_walls_seen_through_its_door_are_hidden_at_rest(scanner_of):
-    # A side camera saw the outer face of each side wall at a grazing angle, so the inner face 7 cm
-    # behind it lies within that cell's depth slack; only its normal, turned away from that camera, tells.
+    # A side camera saw the outer face of each side wall at a grazing angle, so the inner face a wall's
+    # thickness (4-6 cm) behind it lies within that cell's depth slack; only its normal, turned away from that camera, tells.
     scanner = scanner_of("refrigerator", 0)
     c0, _ = scan_with(scanner, {})
     c1, _ = scan_with(scanner, {"door_0": 1.0}, seed=1)
