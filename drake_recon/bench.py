@@ -293,7 +293,9 @@ def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> 
     later = [make_pair(objects[i], j, rng, (j + 1) % len(objects[i]["part"]), noise) for i, j in updated]
     figures: dict = {"n_pairs": len(pairs), "n_objects": len(objects),
                      "motion_source": f"ground-truth joints placed as the robot's fit places them, with {noise.direction_deg} deg "
-                                      f"and {noise.position} units of error (5x the fit's, bench robot)"}
+                                      f"and {noise.position} units of error (5x the fit's, bench robot)",
+                     # The ablations compare only when trained on the same data; the table shows each one's.
+                     "trained": {v: net.card.get("facts", {}).get("data", "unknown") for v, net in nets.items()}}
     ablations = {}
     for variant, net in nets.items():
         rows_v = score_pairs(net, tqdm(pairs, desc=f"bench segmentation ({variant})", unit="pair", file=sys.stderr))
@@ -343,6 +345,7 @@ def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> 
     rows += [(f"{c}: mIoU start / end, A_seg start / end ({v['n_pairs']} pairs)", " / ".join(f"{v[k]:.4f}" for k in FIGURES), "-", "")
              for c, v in figures["per_category"].items()]
     rows.append(("motion vector", "ground truth + 5x the fit's error (said in the JSON)", "", ""))
+    rows += [(f"trained on ({names[v]})", d.split(";")[0], "", "") for v, d in figures["trained"].items()]
     return figures, rows
 
 

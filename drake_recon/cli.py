@@ -108,16 +108,16 @@ def cmd_data(args) -> None:
     if args.kind == "interaction":
         from perception.interaction_data import InteractionDataConfig, build_dataset
 
-        config = InteractionDataConfig(split=args.split, per_category=args.per_category, masked_states=args.masked_states,
-                                       where2act_pulls=args.where2act_pulls, workers=args.workers)
+        config = InteractionDataConfig(split=args.split, masked_states=args.masked_states, where2act_pulls=args.where2act_pulls,
+                                       workers=args.workers, **_given(args, "per_category"))
     elif args.kind == "segmentation":
         from perception.segmentation_data import SegmentationDataConfig, build_dataset
 
-        config = SegmentationDataConfig(split=args.split, per_category=args.per_category, workers=args.workers)
+        config = SegmentationDataConfig(split=args.split, workers=args.workers, **_given(args, "per_category"))
     else:
         from perception.completion_data import CompletionDataConfig, build_dataset
 
-        config = CompletionDataConfig(split=args.split, per_category=args.per_category, workers=args.workers)
+        config = CompletionDataConfig(split=args.split, workers=args.workers, **_given(args, "per_category"))
     files = build_dataset(out, config)
     print(f"{len(files)} objects in {out}")
 
@@ -130,21 +130,21 @@ def cmd_train(args) -> None:
         train(TrainConfig(data=data, out=args.out or str(MODELS_DIR / "interaction.pt"), epochs_critic=args.epochs_critic,
                           epochs_joint=args.epochs_joint, batch=args.batch or 8, labels=args.labels,
                           interactability_target=args.map_target, seed=args.seed, init=args.init or "",
-                          **_given(args, "lr"), **({"oversample": _draws(args.oversample)} if args.oversample else {})), quiet=args.quiet)
+                          **_given(args, "lr", "threads"), **({"oversample": _draws(args.oversample)} if args.oversample else {})), quiet=args.quiet)
     elif args.kind == "segmentation":
         from perception.train_segmentation import SegTrainConfig, train
 
-        train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", seed=args.seed, **_given(args, "epochs", "batch")),
+        train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", seed=args.seed, **_given(args, "epochs", "batch", "threads")),
               quiet=args.quiet)
     elif args.kind == "completion":
         from perception.train_completion import CompletionTrainConfig, train
 
-        train(CompletionTrainConfig(data=data, pairs=args.pairs, seed=args.seed, **_given(args, "out", "epochs", "batch")),
+        train(CompletionTrainConfig(data=data, pairs=args.pairs, seed=args.seed, **_given(args, "out", "epochs", "batch", "threads")),
               quiet=args.quiet)
     else:
         from perception.train_meshing import MeshingTrainConfig, train
 
-        train(MeshingTrainConfig(seed=args.seed, **_given(args, "out", "steps", "batch", "per_category")), quiet=args.quiet)
+        train(MeshingTrainConfig(seed=args.seed, **_given(args, "out", "steps", "batch", "per_category", "threads")), quiet=args.quiet)
 
 
 def cmd_calibrate(args) -> None:
@@ -243,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("kind", choices=("interaction", "segmentation", "completion"),
                    help="completion: the parts' true surfaces; its partial clouds come from the segmentation data")
     p.add_argument("--split", choices=("train", "test"), default="train")
-    p.add_argument("--per-category", type=int, default=40)
+    p.add_argument("--per-category", type=int, help="objects per category (default 40 for interaction, 80 for segmentation and completion)")
     p.add_argument("--masked-states", type=int, default=2, help="interaction: states per object with reconstructed parts masked out")
     p.add_argument("--where2act-pulls", type=int, default=0, help="interaction: per state, pulls executed in Drake for the baseline labels")
     p.add_argument("--workers", type=int, default=2)
@@ -257,6 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="default models/KIND.pt (segmentation ablations: models/segmentation_VARIANT.pt)")
     p.add_argument("--batch", type=int, help="default 8 (interaction, completion), 4 (segmentation)")
     p.add_argument("--epochs", type=int, help="segmentation and completion (default: their training config's)")
+    p.add_argument("--threads", type=int, help="PyTorch threads (default 2, the machine's cores; 1 each to train two networks side by side)")
     g = p.add_argument_group("interaction")
     g.add_argument("--epochs-critic", type=int, default=6, help="phase 1: the critic alone")
     g.add_argument("--epochs-joint", type=int, default=8, help="phase 2: all decoders under the critic's guidance")

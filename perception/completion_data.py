@@ -30,7 +30,7 @@ GT_POINTS = 8192  # samples on each part's ground-truth surface
 @dc.dataclass
 class CompletionDataConfig:
     split: str = "train"
-    per_category: int = 40
+    per_category: int = 80  # the shipped weights' data (models/completion.md), the segmentation pairs' objects
     workers: int = 2
 
 

@@ -42,7 +42,7 @@ NEW_TOLERANCE = 0.012  # m; an interior point of C1 this close to an interior po
 @dc.dataclass
 class SegmentationDataConfig:
     split: str = "train"
-    per_category: int = 30
+    per_category: int = 80  # the shipped weights' data (models/segmentation.md)
     open_min: float = 0.25  # share of the joint range; the robot's single pull opens 0.6 on average (bench robot)
     open_max: float = 1.0
     workers: int = 2

@@ -42,11 +42,13 @@ class SegTrainConfig:
     data: str = "data/segmentation"
     variant: str = "full"
     out: str = ""  # default: models/ + MODEL_FILES[variant]
-    epochs: int = 12
+    epochs: int = 8
     batch: int = 4
     lr: float = 2e-3
     weight_decay: float = 1e-4
-    start_weight: float = 0.8  # the release: 0.8 start + 0.2 end
+    # The release weighs 0.8 start + 0.2 end; the end scan's three classes are the harder task (validation mIoU
+    # 0.897 end against 0.967 start at 0.8), and its labels cut the part and the revealed interior the loop keeps.
+    start_weight: float = 0.6
     updated_share: float = 0.5  # pairs whose C0 is the loop's update after another part
     yaw_jitter_deg: float = 15.0
     misregistration: tuple = (0.004, 0.5)  # normalised units and degrees (sigma) of C1 against C0
