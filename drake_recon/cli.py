@@ -134,7 +134,7 @@ def cmd_train(args) -> None:
     elif args.kind == "segmentation":
         from perception.train_segmentation import SegTrainConfig, train
 
-        train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", seed=args.seed, **_given(args, "epochs", "batch", "threads")),
+        train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", seed=args.seed, **_given(args, "epochs", "batch", "threads", "start_weight")),
               quiet=args.quiet)
     elif args.kind == "completion":
         from perception.train_completion import CompletionTrainConfig, train
@@ -271,6 +271,7 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("segmentation")
     g.add_argument("--variant", choices=("full", "wo_motion", "baseline"), default="full",
                    help="the paper's network or one of its two ablations")
+    g.add_argument("--start-weight", type=float, help="the start scan's share of the loss (default 0.6; the release's 0.8)")
     g = p.add_argument_group("completion")
     g.add_argument("--pairs", default="data/segmentation", help="the scan pairs the partial clouds are cut from")
     g = p.add_argument_group("meshing")

@@ -47,7 +47,7 @@ class SegTrainConfig:
     lr: float = 2e-3
     weight_decay: float = 1e-4
     # The release weighs 0.8 start + 0.2 end; the end scan's three classes are the harder task (validation mIoU
-    # 0.897 end against 0.967 start at 0.8), and its labels cut the part and the revealed interior the loop keeps.
+    # 0.896 end against 0.968 start at 0.8), and its labels cut the part and the revealed interior the loop keeps.
     start_weight: float = 0.6
     updated_share: float = 0.5  # pairs whose C0 is the loop's update after another part
     yaw_jitter_deg: float = 15.0
@@ -194,7 +194,7 @@ def train(config: SegTrainConfig, quiet: bool = False) -> dict:
          "motion": "ground-truth joints placed as the robot's fit places them, with 5x the fit's error "
                    f"({MotionNoise().direction_deg} deg, {MotionNoise().position} units)",
          "command": f"drake-recon train segmentation --variant {config.variant} --data {config.data} "
-                    f"--out {shown(out)} --epochs {config.epochs}",
+                    f"--out {shown(out)} --epochs {config.epochs} --start-weight {config.start_weight:g}",
          "loss": f"cross-entropy, {config.start_weight} start + {1 - config.start_weight:.1f} end"},
         net, config, history, wall, log_path)
     say(f"{publish(net, out, card)} after {wall / 60:.1f} min")
