@@ -139,7 +139,8 @@ def cmd_train(args) -> None:
     elif args.kind == "completion":
         from perception.train_completion import CompletionTrainConfig, train
 
-        train(CompletionTrainConfig(data=data, pairs=args.pairs, seed=args.seed, **_given(args, "out", "epochs", "batch", "threads")),
+        train(CompletionTrainConfig(data=data, pairs=args.pairs, seed=args.seed, init=args.init or "",
+                                    **_given(args, "out", "epochs", "batch", "threads", "lr")),
               quiet=args.quiet)
     else:
         from perception.train_meshing import MeshingTrainConfig, train
@@ -258,14 +259,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, help="default 8 (interaction, completion), 4 (segmentation)")
     p.add_argument("--epochs", type=int, help="segmentation and completion (default: their training config's)")
     p.add_argument("--threads", type=int, help="PyTorch threads (default 2, the machine's cores; 1 each to train two networks side by side)")
+    p.add_argument("--init", help="interaction and completion: weights to go on from (interaction: what their net lacks of the "
+                                  "current config starts at zero)")
+    p.add_argument("--lr", type=float, help="interaction and completion: peak learning rate (default 2e-3 and 1e-3; interaction's "
+                                            "phase 2 at half)")
     g = p.add_argument_group("interaction")
     g.add_argument("--epochs-critic", type=int, default=6, help="phase 1: the critic alone")
     g.add_argument("--epochs-joint", type=int, default=8, help="phase 2: all decoders under the critic's guidance")
     g.add_argument("--labels", choices=("rule", "where2act"), default="rule", help="label source (where2act: the baseline)")
     g.add_argument("--map-target", choices=("labels", "critic"), default="labels",
                    help="the interactability map's target with rule labels: the best labelled pull, or the critic's mean (the paper's)")
-    g.add_argument("--init", help="weights to fine-tune from (what their net lacks of the current config starts at zero)")
-    g.add_argument("--lr", type=float, help="peak learning rate (default 2e-3; phase 2 at half)")
     g.add_argument("--oversample", nargs="+", metavar="CATEGORY=K",
                    help="draw each state of CATEGORY K times an epoch (default trashcan=4: the lid is the only part facing up)")
     g = p.add_argument_group("segmentation")

@@ -60,6 +60,7 @@ class CompletionTrainConfig:
     val_share: float = 0.1
     seed: int = 0
     threads: int = 2
+    init: str = ""  # weights to go on training from: a longer run in steps that each fit a sitting
 
 
 def _to_object_frame(T: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -152,7 +153,8 @@ def train(config: CompletionTrainConfig, quiet: bool = False) -> dict:
     train_files, val_files = matched_files(Path(config.data), Path(config.pairs), config.val_share)
     val = [s for p, f in val_files for s in object_samples(p, f, np.random.default_rng(1))]
     say = (lambda *_: None) if quiet else (lambda m: print(f"[train] {m}", file=sys.stderr, flush=True))
-    net = CompletionNet(CompletionNetConfig())
+    net = CompletionNet.load(Path(config.init)) if config.init else CompletionNet(CompletionNetConfig())
+    before = getattr(net, "card", {}).get("facts", {})
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     out = Path(config.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -160,10 +162,14 @@ def train(config: CompletionTrainConfig, quiet: bool = False) -> dict:
     t0 = time.perf_counter()
     history = []
     decay = None
+    # A continued run's log carries the earlier run's rows, so the file holds the whole curve.
+    earlier_log = Path(config.init).with_suffix(".csv") if config.init else None
+    earlier = list(csv.reader(earlier_log.open()))[1:] if earlier_log and earlier_log.is_file() else []
+    epoch0, step, wall0 = (int(earlier[-1][0]) + 1, int(earlier[-1][1]), float(earlier[-1][4])) if earlier else (0, 0, 0.0)
     with open(log_path, "w", newline="") as fh:
         log = csv.writer(fh)
         log.writerow(["epoch", "step", "cd_l1_stages", "total", "wall_s"])
-        step = 0
+        log.writerows(earlier)
         for epoch in range(config.epochs):
             # The fit's error drawn afresh every epoch: the same part never comes back the same.
             samples = [s for p, f in train_files for s in object_samples(p, f, rng)]
@@ -180,7 +186,8 @@ def train(config: CompletionTrainConfig, quiet: bool = False) -> dict:
                 opt.step()
                 decay.step()
                 step += 1
-                log.writerow([epoch, step, " ".join(f"{v:.5f}" for v in stages), f"{loss.item():.5f}", f"{time.perf_counter() - t0:.1f}"])
+                log.writerow([epoch0 + epoch, step, " ".join(f"{v:.5f}" for v in stages), f"{loss.item():.5f}",
+                             f"{wall0 + time.perf_counter() - t0:.1f}"])
                 bar.set_postfix({"final_cd_l1": f"{stages[-1]:.4f}"})
             fh.flush()
             if val:
@@ -200,7 +207,9 @@ def train(config: CompletionTrainConfig, quiet: bool = False) -> dict:
                            f"motion with the robot's fit error ({MotionNoise().direction_deg} deg, "
                            f"{MotionNoise().position} units, {RANGE_ERROR:.0%} of the range)",
          "command": f"drake-recon train completion --data {config.data} --pairs {config.pairs} --out {shown(out)} "
-                    f"--epochs {config.epochs}",
+                    f"--epochs {config.epochs}" + (f" --init {shown(Path(config.init))} --lr {config.lr:g}" if config.init else ""),
+         **({"continued_from": f"{shown(Path(config.init))}, trained by `{before.get('command', '?')}` "
+                               f"({before.get('training_time', '?')})"} if config.init else {}),
          "loss": "Chamfer-L1 at every stage (seeds, coarse, each upsampling)",
          "metrics": "object's normalised frame, 2,048 points: CD x1e3, EMD x1e2; cd_floor = two 2,048-point draws of the 8,192 truth samples"},
         net, config, history, wall, log_path)

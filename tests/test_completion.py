@@ -11,7 +11,7 @@ from perception.completion_data import CompletionDataConfig, moving_partial, obj
 from perception.completion_net import CompletionNet, PartFrame, complete_part
 from perception.meshing import MESHERS, mesh_cloud, surface_samples
 from perception.segmentation_data import SegmentationDataConfig, object_pairs
-from perception.train_completion import CompletionSample, loss_of
+from perception.train_completion import CompletionSample, CompletionTrainConfig, loss_of, train
 
 
 @pytest.fixture(scope="module")
@@ -64,6 +64,26 @@ def test_training_steps_reduce_the_loss_on_one_part(storage):
     assert stages[-1] < 0.8 * first
     out = complete_part(net, partial, sample.motion, rng)
     assert out[0].shape == (4096, 3) and out[1] == "completed by the network"
+
+
+def test_a_continued_training_keeps_the_earlier_log_and_names_its_start(storage, tmp_path):
+    pairs_dir, surfaces_dir = tmp_path / "pairs", tmp_path / "surfaces"
+    pairs_dir.mkdir(), surfaces_dir.mkdir()
+    np.savez_compressed(pairs_dir / "storage_3.npz", **storage[0])
+    np.savez_compressed(surfaces_dir / "storage_3.npz", **storage[1])
+    np.savez_compressed(pairs_dir / "storage_4.npz", **object_pairs("storage", 4, SegmentationDataConfig()))  # validates
+    np.savez_compressed(surfaces_dir / "storage_4.npz", **object_surfaces("storage", 4, CompletionDataConfig()))
+    common = dict(data=str(surfaces_dir), pairs=str(pairs_dir), epochs=1, batch=2, threads=1)
+    first, second = tmp_path / "first.pt", tmp_path / "second.pt"
+    train(CompletionTrainConfig(out=str(first), **common), quiet=True)
+    card = train(CompletionTrainConfig(out=str(second), init=str(first), lr=5e-4, **common), quiet=True)
+    rows = first.with_suffix(".csv").read_text().splitlines()[1:]
+    both = second.with_suffix(".csv").read_text().splitlines()[1:]
+    assert both[:len(rows)] == rows and len(both) == 2 * len(rows)
+    assert [int(r.split(",")[1]) for r in both] == list(range(1, len(both) + 1))
+    assert int(both[-1].split(",")[0]) == 1, "the continued run's epochs follow the earlier run's"
+    assert card["facts"]["continued_from"].startswith(f"{first}, trained by `drake-recon train completion")
+    assert f"--init {first} --lr 0.0005" in card["facts"]["command"]
 
 
 def test_degenerate_clouds_get_a_fallback_that_says_what_it_did():
