@@ -60,7 +60,7 @@ class CompletionTrainConfig:
     val_share: float = 0.1
     seed: int = 0
     threads: int = 2
-    init: str = ""  # weights to go on training from: a longer run in steps that each fit a sitting
+    init: str = ""  # weights to go on from: a long training split into runs that each fit a session
 
 
 def _to_object_frame(T: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -164,7 +164,7 @@ def train(config: CompletionTrainConfig, quiet: bool = False) -> dict:
     decay = None
     # A continued run's log carries the earlier run's rows, so the file holds the whole curve.
     earlier_log = Path(config.init).with_suffix(".csv") if config.init else None
-    earlier = list(csv.reader(earlier_log.open()))[1:] if earlier_log and earlier_log.is_file() else []
+    earlier = list(csv.reader(earlier_log.read_text().splitlines()))[1:] if earlier_log and earlier_log.is_file() else []
     epoch0, step, wall0 = (int(earlier[-1][0]) + 1, int(earlier[-1][1]), float(earlier[-1][4])) if earlier else (0, 0, 0.0)
     with open(log_path, "w", newline="") as fh:
         log = csv.writer(fh)
