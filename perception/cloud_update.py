@@ -26,6 +26,10 @@ REST_BOX_MARGIN = 0.02  # m; about the scans' noise and registration error at th
 # scan spacings, and points left there drew pulls that rebuilt the part (storage seed 5: drawer_1's
 # edge, 14 mm from its merged cloud, pulled again after the drawer was reconstructed).
 PART_MASK_MARGIN = 0.02
+# A door's or lid's panel (``panel_angle``): its plane holds this share of the part's points within
+# PANEL_THICKNESS (m; under a panel's thickness, so one face wins), and its normal stands at least
+# PANEL_ACROSS_AXIS (sine) off the hinge's direction, as a plane holding the hinge does.
+PANEL_INLIERS, PANEL_THICKNESS, PANEL_ACROSS_AXIS = 0.2, 0.005, 0.8
 
 
 @dc.dataclass
@@ -79,18 +83,23 @@ def undo_motion(cloud: Cloud, joint_type: str, origin: np.ndarray, direction: np
 
 def opened_amount(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str, origin: np.ndarray,
                   direction: np.ndarray, amount: float, tolerance: float = 0.01) -> float:
-    """How far the part stood open in C1, from the scans: the amount near the fitted one (the cup's
-    path) that brings most of P1 back within ``tolerance`` of P0. The part can go on moving after
-    the cup lets go (a door swung on by 6 degrees, and P1 moved back by the cup's range missed P0
-    by centimetres, one flung to its limit stood 45 degrees past the cup's last sample); the fitted
-    amount stands unless another one is clearly better."""
+    """How far the part stood open in C1, from the scans. The part can go on moving after the cup
+    lets go (a door swung on by 6 degrees, and P1 moved back by the cup's range missed P0 by
+    centimetres, one flung to its limit stood 45 degrees past the cup's last sample). A door or lid
+    takes the turn of its panel (``panel_angle``) where that lies in the window around the fitted
+    amount (the cup's path); any other part the amount in the window that brings most of P1 back
+    within ``tolerance`` of P0, where it is clearly better than the fitted one."""
     p0, p1 = c0.points[labels0 == MOVING], c1.subset(labels1 == MOVING)
     if len(p0) < 30 or len(p1) < 30:
         return amount
-    tree = cKDTree(p0)
-    p1 = p1.subset(np.linspace(0, len(p1) - 1, min(len(p1), 1000)).astype(int))  # a thousand points tell the angle
     # Short of the cup's figure by a little (a part that swung back), beyond it by much (one that swung on).
     back, on, step = (np.deg2rad(25.0), np.deg2rad(90.0), np.deg2rad(0.5)) if joint_type == "revolute" else (0.08, 0.3, 0.002)
+    if joint_type == "revolute":
+        panel = panel_angle(p0, p1.points, direction, amount)
+        if panel is not None and amount - back <= panel <= amount + on:
+            return panel
+    tree = cKDTree(p0)
+    p1 = p1.subset(np.linspace(0, len(p1) - 1, min(len(p1), 1000)).astype(int))  # a thousand points tell the angle
     amounts = amount + np.arange(-back, on + step / 2, step)
 
     def share(a: float) -> float:
@@ -101,13 +110,36 @@ def opened_amount(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray
     return float(amounts[best]) if shares[best] > share(amount) + 0.1 else amount
 
 
+def panel_angle(p0: np.ndarray, p1: np.ndarray, direction: np.ndarray, near: float) -> float | None:
+    """The angle about ``direction`` from P0's dominant plane to P1's (Open3D's RANSAC), the one of the
+    two that a plane's unsigned normal leaves nearest ``near``; None where either cloud holds no
+    panel (under PANEL_INLIERS of its points on one plane, or a plane across the axis). A door's or
+    lid's panel turns by the opened angle whichever face each scan saw, while matching points pulls
+    the inner face C1 sees onto the outer face C0 saw: on bench_full24's five doors and lids the
+    matched angle stood 0.1 to 5.0 degrees off the truth, the panels' 0.0 to 0.5."""
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+    normals = []
+    for points in (p0, p1):
+        o3d.utility.random.seed(0)  # RANSAC draws from Open3D's own generator: seeded, the figure repeats
+        plane, inliers = _cloud(points).segment_plane(PANEL_THICKNESS, 3, 500, probability=0.9999)
+        n = np.asarray(plane[:3]) - d * np.dot(plane[:3], d)
+        if len(inliers) < PANEL_INLIERS * len(points) or np.linalg.norm(n) < PANEL_ACROSS_AXIS:
+            return None
+        normals.append(n / np.linalg.norm(n))
+    a = np.arctan2(np.dot(np.cross(*normals), d), np.dot(*normals))
+    return float(a + np.pi * np.round((near - a) / np.pi))
+
+
+def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
+
+
 def without_outliers(cloud: Cloud) -> Cloud:
     """Drop points with fewer than OUTLIER_NEIGHBOURS others within OUTLIER_RADIUS (Open3D). A static
     point mislabelled moving near a hinge is carried by the inverse motion up to a metre away, and one
     such point stretches the part's box (the completion network's frame) to a size the part does not
     have; a statistical filter also took the sparse far side of a drawer, which the box needs."""
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud.points))
-    _, keep = pcd.remove_radius_outlier(OUTLIER_NEIGHBOURS, OUTLIER_RADIUS)
+    _, keep = _cloud(cloud.points).remove_radius_outlier(OUTLIER_NEIGHBOURS, OUTLIER_RADIUS)
     return cloud.subset(np.asarray(keep, int)) if len(keep) else cloud
 
 

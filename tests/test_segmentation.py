@@ -11,7 +11,7 @@ from drake_recon.cli import main
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
-from perception.cloud_update import Cloud, masked_exterior, merge, opened_amount, part_cloud, undo_motion, update_static
+from perception.cloud_update import Cloud, masked_exterior, merge, opened_amount, panel_angle, part_cloud, undo_motion, update_static
 from perception.segmentation_data import MOVING, REVEALED, STATIC, SegmentationDataConfig, make_pair, object_pairs
 from perception.segmentation_net import VARIANTS, SegmentationNet, SegmentationNetConfig
 from perception.systems import SegmentationSystem, point_cloud
@@ -155,6 +155,22 @@ def test_the_opened_amount_comes_from_the_scans_when_the_part_swung_on():
     assert amount == pytest.approx(1.1, abs=np.deg2rad(1.0))
     # Where the scans cannot tell (too few points), the cup's figure stands.
     assert opened_amount(c0, labels * 0, c1, labels, "revolute", np.zeros(3), np.array([0, 0, -1.0]), 0.99) == 0.99
+
+
+def test_a_door_seen_from_its_two_faces_takes_the_turn_of_its_panel():
+    """C0 saw the door's outer face, C1 (opened) only its inner face 2 cm behind: matching the points pulls
+    one face onto the other and stays at the cup's figure, the panel's plane turns by the true angle."""
+    rng = np.random.default_rng(2)
+    face = np.column_stack([np.zeros(600), rng.uniform(0, 0.5, 600), rng.uniform(0, 0.8, 600)])
+    c0 = Cloud(face + rng.normal(0, 0.001, face.shape), np.tile([-1.0, 0, 0], (600, 1)))
+    R = Rotation.from_rotvec([0, 0, -1.2]).as_matrix()
+    inner = face + [0.02, 0, 0]
+    c1 = Cloud(inner @ R.T + rng.normal(0, 0.001, face.shape), np.tile([1.0, 0, 0], (600, 1)) @ R.T)
+    labels = np.full(600, MOVING)
+    cup = 1.2 - np.deg2rad(5.0)
+    assert opened_amount(c0, labels, c1, labels, "revolute", np.zeros(3), np.array([0, 0, -1.0]), cup) == pytest.approx(1.2, abs=np.deg2rad(0.5))
+    # A cloud with no panel in it (points through a volume) leaves the angle to the matching.
+    assert panel_angle(rng.random((600, 3)), c1.points, np.array([0, 0, -1.0]), cup) is None
 
 
 def test_the_part_cloud_drops_static_points_mislabelled_as_moving():
