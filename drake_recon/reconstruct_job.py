@@ -253,6 +253,9 @@ def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartMod
         **{k: _mean([r[k] for r in measured if k in r]) for k in ("E_comp_cd", "E_comp_emd", "E_recon_cd", "E_recon_emd", "cd_floor")},
         "E_mo_dir": _mean([r["errors"]["E_mo_dir"] for r in parts if "errors" in r]),
         "E_mo_pos": _mean([r["errors"]["E_mo_pos"] for r in parts if "errors" in r and "E_mo_pos" in r["errors"]]),
+        # Motion range error (DESIGN.md section 5) of the amount the part stood open in C1: degrees, x1e2 normalised.
+        "E_range_deg": _mean([np.degrees(r["range_error"]) for r in state.iterations if _opened_by(r, "revolute")]),
+        "E_range": _mean([r["range_error"] * gt.scale_norm * 1e2 for r in state.iterations if _opened_by(r, "prismatic")]),
         "interior_coverage": truth.interior_coverage([p.mesh for p in state.parts] + [body.mesh]),
         # Evaluation: how far the views of the opened states sat from the truth once registered to C0.
         "registration_mm": _mean([e for r in state.iterations for e in r.get("registration_error_mm", [])]),
@@ -264,3 +267,7 @@ def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartMod
         "iterations": state.iterations,
     }
     return report
+
+
+def _opened_by(record: dict, joint_type: str) -> bool:
+    return "range_error" in record and record["fitted"]["type"] == joint_type

@@ -301,6 +301,8 @@ class Loop:
         self.say(f"iter {k} | completion | {name} ({o.fit.type})")
         fit = dc.replace(o.fit, range=opened_amount(S, L0, C1, L1, o.fit.type, o.fit.origin, o.fit.direction, o.fit.range))
         record["range_fitted"], record["range_from_scans"] = o.fit.range, fit.range
+        if part >= 0:  # evaluation: the amount C1 truly stood open, rad or m as the joint
+            record["range_error"] = abs(fit.range - (c1.joint_positions[opened] - self.gt.parts[part].joint.lower))
         merged = part_cloud(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
         completed_n, how = self.perception.complete(self.to_norm(merged.points), M, true_part=part, to_norm=self.to_norm)
         completed = self.to_world(completed_n)

@@ -13,6 +13,8 @@ FIGURES = [("A_action", "A_action", "0.41"), ("mIoU_start", "mIoU start", "0.957
            ("E_comp_cd", "E_comp CD (x1e3)", "0.254"), ("E_comp_emd", "E_comp EMD (x1e2)", "1.583"),
            ("E_recon_cd", "E_recon CD (x1e3)", "0.448"), ("E_recon_emd", "E_recon EMD (x1e2)", "0.999"),
            ("cd_floor", "CD floor (x1e3)", "-"), ("E_mo_dir", "E_mo dir (x1e2)", "2.00"), ("E_mo_pos", "E_mo pos (x1e2)", "1.13"),
+           ("E_range_deg", "opened angle in C1 off the truth, doors and lids (deg)", "-"),
+           ("E_range", "opened length in C1 off the truth, drawers (x1e2)", "-"),
            ("interior_coverage", "interior coverage", "-"), ("twin_cd", "twin CD, re-simulated (x1e3)", "-"),
            ("registration_mm", "opened-state views off the truth after registration (mm)", "-")]
 STAGES = ("interactability.png", "segmentation.png", "completion.png", "mesh_error.png")

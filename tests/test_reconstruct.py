@@ -73,6 +73,8 @@ def test_reconstruct_writes_parts_twin_and_report_and_resumes_a_killed_run(tmp_p
     assert 0 < first["registration_mm"] < 10
     record = json.loads((out / "iter_0" / "iteration.json").read_text())
     assert record["result"] == "reconstructed" and (out / "iter_0" / f"{record['part']}.obj").is_file()
+    # How far the part stood open in C1, from the scans, against the simulator's joint.
+    assert record["range_error"] < (np.deg2rad(2.0) if record["fitted"]["type"] == "revolute" else 0.01)
     assert (out / "twin" / "twin.sdf").is_file() and (out / "twin" / "twin.urdf").is_file()
     assert (out / "report.html").stat().st_size > 100_000 and (out / "model.png").is_file()
     # Without --resume an earlier run is not overwritten.
