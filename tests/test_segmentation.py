@@ -153,13 +153,18 @@ def test_the_opened_amount_comes_from_the_scans_when_the_part_swung_on():
     labels = np.full(400, MOVING)
     amount = opened_amount(c0, labels, c1, labels, "revolute", np.zeros(3), np.array([0, 0, -1.0]), 0.99)
     assert amount == pytest.approx(1.1, abs=np.deg2rad(1.0))
+    # A part with no panel in it (a bin that swings out) gets its amount by matching the points.
+    bin_ = rng.uniform([0.05, 0.05, 0.0], [0.4, 0.5, 0.8], (400, 3))
+    amount = opened_amount(Cloud(bin_, c0.normals), labels, Cloud(bin_ @ R.T, c0.normals), labels, "revolute", np.zeros(3),
+                           np.array([0, 0, -1.0]), 0.99)
+    assert amount == pytest.approx(1.1, abs=np.deg2rad(1.0))
     # Where the scans cannot tell (too few points), the cup's figure stands.
     assert opened_amount(c0, labels * 0, c1, labels, "revolute", np.zeros(3), np.array([0, 0, -1.0]), 0.99) == 0.99
 
 
 def test_a_door_seen_from_its_two_faces_takes_the_turn_of_its_panel():
     """C0 saw the door's outer face, C1 (opened) only its inner face 2 cm behind: matching the points pulls
-    one face onto the other and stays at the cup's figure, the panel's plane turns by the true angle."""
+    one face onto the other (72.3 degrees for the true 68.8), the panel's plane turns by the true angle."""
     rng = np.random.default_rng(2)
     face = np.column_stack([np.zeros(600), rng.uniform(0, 0.5, 600), rng.uniform(0, 0.8, 600)])
     c0 = Cloud(face + rng.normal(0, 0.001, face.shape), np.tile([-1.0, 0, 0], (600, 1)))
