@@ -121,7 +121,7 @@ def panel_angle(p0: np.ndarray, p1: np.ndarray, direction: np.ndarray, near: flo
     normals = []
     for points in (p0, p1):
         o3d.utility.random.seed(0)  # RANSAC draws from Open3D's own generator: seeded, the figure repeats
-        plane, inliers = _cloud(points).segment_plane(PANEL_THICKNESS, 3, 500, probability=0.9999)
+        plane, inliers = open3d_cloud(points).segment_plane(PANEL_THICKNESS, 3, 500, probability=0.9999)
         n = np.asarray(plane[:3]) - d * np.dot(plane[:3], d)
         if len(inliers) < PANEL_INLIERS * len(points) or np.linalg.norm(n) < PANEL_ACROSS_AXIS:
             return None
@@ -130,7 +130,7 @@ def panel_angle(p0: np.ndarray, p1: np.ndarray, direction: np.ndarray, near: flo
     return float(a + np.pi * np.round((near - a) / np.pi))
 
 
-def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+def open3d_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
     return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
 
 
@@ -139,7 +139,7 @@ def without_outliers(cloud: Cloud) -> Cloud:
     point mislabelled moving near a hinge is carried by the inverse motion up to a metre away, and one
     such point stretches the part's box (the completion network's frame) to a size the part does not
     have; a statistical filter also took the sparse far side of a drawer, which the box needs."""
-    _, keep = _cloud(cloud.points).remove_radius_outlier(OUTLIER_NEIGHBOURS, OUTLIER_RADIUS)
+    _, keep = open3d_cloud(cloud.points).remove_radius_outlier(OUTLIER_NEIGHBOURS, OUTLIER_RADIUS)
     return cloud.subset(np.asarray(keep, int)) if len(keep) else cloud
 
 

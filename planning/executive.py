@@ -25,6 +25,7 @@ from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer
 from drake_recon.robot import ARM_JOINTS, BASE_JOINTS, READY_ARM, TORSO_JOINT, TUCKED_ARM
 from drake_recon.world import World
+from perception.cloud_update import open3d_cloud
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan, Scanner, View, normals_toward
 from planning.control import RobotCommand
@@ -486,7 +487,7 @@ class Executive:
         a microwave, two fridges and a table the views ended 3.6 mm off on average (largest 16), against
         32 (77) all together only and 38 (137) one by one only (those two on the unthinned views)."""
         # Each view thinned to REGISTER_VOXEL first: its 40,000 to 140,000 points took half a minute a scan.
-        thin = [np.asarray(_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points) for v in views]
+        thin = [np.asarray(open3d_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points) for v in views]
         thin_normals = [normals_toward(p, v.X_WC[:3, 3], NORMAL_KNN) for p, v in zip(thin, views)]
         together = self._comparable(np.concatenate(thin), np.concatenate(thin_normals), c0, moved)
         T0 = _rounds(lambda T: register(_apply(T, together), _unmoved(c0.points, moved)))
@@ -768,12 +769,12 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     back turned by 25 degrees). ``prior_sigma`` (x, y, yaw of the base standing at ``pivot``): the
     odometry's spread as a Gaussian prior on the correction (against residuals of PRIOR_RESIDUAL_SIGMA), so a
     direction the clouds leave free (along a flat front) stays where odometry put it."""
-    src_cloud = _cloud(source)
+    src_cloud = open3d_cloud(source)
     if source_normals is not None:
         src_cloud.normals = o3d.utility.Vector3dVector(np.asarray(source_normals, float))
     src_cloud = src_cloud.voxel_down_sample(0.005)
     src, src_n = np.asarray(src_cloud.points), _unit(np.asarray(src_cloud.normals))
-    tgt = _cloud(target)
+    tgt = open3d_cloud(target)
     if target_normals is not None:
         tgt.normals = o3d.utility.Vector3dVector(np.asarray(target_normals, float))
     tgt = tgt.voxel_down_sample(0.005)
@@ -839,10 +840,6 @@ def _apply(T: np.ndarray, p: np.ndarray) -> np.ndarray:
 
 def _moved_view(view: View, T: np.ndarray) -> View:
     return dc.replace(view, points=_apply(T, view.points), X_WC=T @ view.X_WC)
-
-
-def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, float)))
 
 
 def _turned(p: np.ndarray, x: np.ndarray) -> np.ndarray:
