@@ -477,9 +477,9 @@ class Executive:
 
     def registered_to(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None, views: list[View]) -> list[View]:
         """The views of an opened state (the first, then the side views registered to it), each brought into
-        C0's frame. First all together, on the points C0 has a counterpart for (``_comparable``): the side
-        views start up to 14 cm off (two degrees of yaw, 4 m from a fridge), beyond ICP's reach on the little
-        they share with C0. Then one by one: a side view sees the body's side walls, which did not move,
+        C0's frame. First all together, on the points C0 has a counterpart for (``_comparable``), held by the
+        odometry prior: the side views start up to 14 cm off (two degrees of yaw, 4 m from a fridge), beyond
+        ICP's reach on the little they share with C0. Then one by one: a side view sees the body's side walls, which did not move,
         and goes to C0 on its own (the moved part left out, pairs facing apart dropped: an inner wall seen
         through the opening lies a wall's thickness behind the outer face C0 saw, facing the other way);
         the first view looks into the opening and shares little with C0, so it goes to C0 plus the side
@@ -490,7 +490,10 @@ class Executive:
         thin = [np.asarray(open3d_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points) for v in views]
         thin_normals = [normals_toward(p, v.X_WC[:3, 3], NORMAL_KNN) for p, v in zip(thin, views)]
         together = self._comparable(np.concatenate(thin), np.concatenate(thin_normals), c0, moved)
-        T0 = _rounds(lambda T: register(_apply(T, together), _unmoved(c0.points, moved)))
+        # With the odometry prior of the first view's base (the camera stands a hand's width from it): with the door
+        # and the interior left out, a fridge leaves little but side walls, and along them the views slid 10 cm.
+        T0 = _rounds(lambda T: register(_apply(T, together), _unmoved(c0.points, moved),
+                                        prior_sigma=self.drift_sigma, pivot=views[0].X_WC[:2, 3]))
         with_normals = [(_apply(T0, p), n @ T0[:3, :3].T) for p, n in zip(thin, thin_normals)]
         target, target_normals = _unmoved(c0.points, moved), _unmoved(c0.normals, moved, c0.points)
         Ts, placed = [], []
