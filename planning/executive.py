@@ -479,10 +479,10 @@ class Executive:
         """The views of an opened state (the first, then the side views registered to it), each brought into
         C0's frame. First all together, on the points C0 has a counterpart for (``_comparable``), held by the
         odometry prior: the side views start up to 14 cm off (two degrees of yaw, 4 m from a fridge), beyond
-        ICP's reach on the little they share with C0. Then one by one: a side view sees the body's side walls, which did not move,
-        and goes to C0 on its own (the moved part left out, pairs facing apart dropped: an inner wall seen
-        through the opening lies a wall's thickness behind the outer face C0 saw, facing the other way);
-        the first view looks into the opening and shares little with C0, so it goes to C0 plus the side
+        ICP's reach on the little they share with C0. Then one by one: a side view sees the body's side walls,
+        which did not move, and goes to C0 on its own (the moved part left out, pairs facing apart dropped: an
+        inner wall seen through the opening lies a wall's thickness behind the outer face C0 saw, facing the
+        other way); the first view looks into the opening and shares little with C0, so it goes to C0 plus the side
         views, which saw the same open part and interior. On one pull each of an oven, two dishwashers,
         a microwave, two fridges and a table the views ended 3.6 mm off on average (largest 16), against
         32 (77) all together only and 38 (137) one by one only (those two on the unthinned views)."""

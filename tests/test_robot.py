@@ -133,7 +133,7 @@ def test_the_planner_closes_a_part_it_is_no_longer_told_is_open(robot_world):
 
 def test_the_views_of_an_opened_fridge_do_not_slide_along_its_side_walls(object_dirs):
     # Refrigerator seed 5 with its door opened 97 degrees (noise seed 5): the opened state's three head views,
-    # thinned as the registration thins them, with 2,000 of each view's points and where they truly lie (mm).
+    # thinned as the registration thins them, and 2,000 of each view's points with where they truly lie (mm).
     # With the door and the interior left out, C0 shares little but side walls with them. Without the odometry
     # prior the first two views slid along them from 20 and 25 mm off to 157 and 155 in the run, and to 30 and
     # 27 here (the points rounded to mm); with it they end 12 and 10.
