@@ -45,6 +45,11 @@ REGISTER_ROUNDS = 2  # an opened state's registrations to C0 run ICP twice, the 
 REGISTER_VOXEL = 0.01  # m: the opened state's views are thinned to this before their registrations
 NORMAL_KNN = 20  # neighbours for the registrations' normals
 NORMAL_AGREE_DEG = 60.0  # registration pairs facing farther apart are different faces (an inner wall behind an outer one)
+# Of a registration's information per source point (yaw scaled to metres at the cloud's radius), the least a direction
+# needs to be moved along (``register``'s ``hold_weak``). A fridge view of its hinge-side wall pinned its depth at
+# under 5e-5 and slid 11 cm along it; at 5e-4 to 8e-4 it still ended 7 cm off, and 1.5e-3 held a fridge view that
+# needed to move (8 -> 20 mm).
+WEAK_INFORMATION = 1e-3
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
 FOLLOW_NO_FURTHER = "the robot can follow the fitted motion no further"
@@ -479,11 +484,12 @@ class Executive:
         """The views of an opened state (the first, then the side views registered to it), each brought into
         C0's frame. First all together, on the points C0 has a counterpart for (``_comparable``), held by the
         odometry prior: the side views start up to 14 cm off (two degrees of yaw, 4 m from a fridge), beyond
-        ICP's reach on the little they share with C0. Then one by one: a side view sees the body's side walls,
-        which did not move, and goes to C0 on its own (the moved part left out, pairs facing apart dropped: an
-        inner wall seen through the opening lies a wall's thickness behind the outer face C0 saw, facing the
-        other way); the first view looks into the opening and shares little with C0, so it goes to C0 plus the side
-        views, which saw the same open part and interior. On one pull each of an oven, two dishwashers,
+        ICP's reach on the little they share with C0. Then one by one, each held where the points leave it free
+        (``hold_weak``): a side view sees the body's side walls, which did not move, and goes to C0 on its own
+        (the moved part left out, pairs facing apart dropped: an inner wall seen through the opening lies a
+        wall's thickness behind the outer face C0 saw, facing the other way); the first view looks into the
+        opening and shares little with C0, so it goes to C0 plus the side views, which saw the same open part
+        and interior. On one pull each of an oven, two dishwashers,
         a microwave, two fridges and a table the views ended 3.6 mm off on average (largest 16), against
         32 (77) all together only and 38 (137) one by one only (those two on the unthinned views)."""
         # Each view thinned to REGISTER_VOXEL first: its 40,000 to 140,000 points took half a minute a scan.
@@ -500,13 +506,14 @@ class Executive:
         for p, n in with_normals[1:]:
             source, source_normals = _unmoved(p, moved), _unmoved(n, moved, p)
             T = _rounds(lambda T: register(_apply(T, source), target, source_normals=source_normals @ T[:3, :3].T,
-                                           target_normals=target_normals))
+                                           target_normals=target_normals, hold_weak=True))
             Ts.append(T @ T0)
             placed.append((_apply(T, p), n @ T[:3, :3].T))  # the whole view: its open part is the first view's too
         p, n = with_normals[0]
         target = np.concatenate([target, *(q for q, _ in placed)])
         target_normals = np.concatenate([target_normals, *(qn for _, qn in placed)])
-        T = _rounds(lambda T: register(_apply(T, p), target, source_normals=n @ T[:3, :3].T, target_normals=target_normals))
+        T = _rounds(lambda T: register(_apply(T, p), target, source_normals=n @ T[:3, :3].T, target_normals=target_normals,
+                                       hold_weak=True))
         return [_moved_view(view, T_view) for view, T_view in zip(views, [T @ T0, *Ts])]
 
     def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
@@ -761,7 +768,7 @@ class Executive:
 
 def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06, source_normals: np.ndarray | None = None,
              target_normals: np.ndarray | None = None, prior_sigma: np.ndarray | None = None,
-             pivot: np.ndarray | None = None) -> np.ndarray:
+             pivot: np.ndarray | None = None, hold_weak: bool = False) -> np.ndarray:
     """Point-to-plane ICP of ``source`` onto ``target`` in the base's three degrees of freedom (x, y, yaw):
     4x4. Hand-written because Open3D's ICP solves for all six: on a view of one fridge door its fine stages
     tilted the cloud by a degree, and that tilt times the door's height came back as 3 to 10 cm of slide once
@@ -771,7 +778,10 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     ICP sliding along a box's faces, and the identity is returned instead (an opened microwave's scan came
     back turned by 25 degrees). ``prior_sigma`` (x, y, yaw of the base standing at ``pivot``): the
     odometry's spread as a Gaussian prior on the correction (against residuals of PRIOR_RESIDUAL_SIGMA), so a
-    direction the clouds leave free (along a flat front) stays where odometry put it."""
+    direction the clouds leave free (along a flat front) stays where odometry put it. Without a prior, ``hold_weak``
+    keeps such a direction where it started instead: each step is cut to the eigen-directions of the information
+    matrix that carry at least WEAK_INFORMATION per point (Zhang, Kaess and Singh's degeneracy-aware solution
+    remapping, ICRA 2016); along the others a few mismatched pairs are all that moves the cloud."""
     src_cloud = open3d_cloud(source)
     if source_normals is not None:
         src_cloud.normals = o3d.utility.Vector3dVector(np.asarray(source_normals, float))
@@ -788,6 +798,7 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     use_normals = facing is not None and source_normals is not None
     tree = cKDTree(points)
     centre = src.mean(0)  # turning about the cloud's own centre keeps the yaw and the shift apart
+    scale = np.diag([1.0, 1.0, 1.0 / np.sqrt(np.mean(np.sum((src[:, :2] - centre[:2]) ** 2, axis=1)))])  # yaw to metres
     x = np.zeros(3)
     prior = np.zeros((3, 3)) if prior_sigma is None else _prior_information(prior_sigma, centre[:2] - pivot[:2]) * PRIOR_RESIDUAL_SIGMA**2
     for dist in (max_distance, max_distance / 3, max_distance / 6, max_distance / 12):  # stopped at a third, side views came out a degree off
@@ -803,7 +814,12 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
             r = np.sum((p + centre - points[j[ok]]) * n, axis=1)
             J = np.column_stack([n[:, 0], n[:, 1], (p[:, 0] - x[0]) * n[:, 1] - (p[:, 1] - x[1]) * n[:, 0]])
             w = 1.0 / np.maximum(np.abs(r) / (dist / 3), 1.0)
-            step = -np.linalg.solve(J.T @ (J * w[:, None]) + prior + 1e-9 * np.eye(3), J.T @ (w * r) + prior @ x)
+            H = J.T @ (J * w[:, None])
+            step = -np.linalg.solve(H + prior + 1e-9 * np.eye(3), J.T @ (w * r) + prior @ x)
+            if hold_weak:
+                information, directions = np.linalg.eigh(scale @ H @ scale / len(src))
+                kept = directions[:, information >= WEAK_INFORMATION]
+                step = scale @ kept @ kept.T @ np.linalg.solve(scale, step)
             x += step
             if np.linalg.norm(step) < 1e-4:
                 break

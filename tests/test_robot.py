@@ -131,14 +131,17 @@ def test_the_planner_closes_a_part_it_is_no_longer_told_is_open(robot_world):
     assert joint.GetOnePosition(scene.plant_context) == pytest.approx(door.joint.lower)
 
 
-def test_the_views_of_an_opened_fridge_do_not_slide_along_its_side_walls(object_dirs):
-    # Refrigerator seed 5 with its door opened 97 degrees (noise seed 5): the opened state's three head views,
+@pytest.mark.parametrize("seed, limits_mm", [(5, (15.0, 15.0, 15.0)), (0, (15.0, 15.0, 40.0))])
+def test_the_views_of_an_opened_fridge_do_not_slide_along_its_side_walls(object_dirs, seed, limits_mm):
+    # Refrigerators seed 5 and 0, their doors opened (noise seeds 5 and 0): the opened state's three head views,
     # thinned as the registration thins them, and 2,000 of each view's points with where they truly lie (mm).
-    # With the door and the interior left out, C0 shares little but side walls with them. Without the odometry
-    # prior the first two views slid along them from 20 and 25 mm off to 157 and 155 in the run, and to 30 and
-    # 27 here (the points rounded to mm); with it they end 12 and 10.
-    f = np.load(Path(__file__).parent / "fixtures" / "opened_fridge_views.npz")
-    world = build_world(Scenario(object_dir=str(object_dirs("refrigerator", 5)), robot=RobotConfig(enabled=True)))
+    # With the door and the interior left out, C0 shares little but side walls with them.
+    # Seed 5: without the odometry prior the first two views slid along them from 20 and 25 mm off to 157 and 155
+    # in the run, and to 30 and 27 here (the points rounded to mm); with it they end 12 and 10 (10 and 8 with hold_weak).
+    # Seed 0: the third view sees the hinge-side wall, which leaves its depth free; registered on its own it slid
+    # from 98 mm off (after the side-to-first step) to 85; held along that direction (hold_weak) it ends 25.
+    f = np.load(Path(__file__).parent / "fixtures" / f"opened_fridge{seed}_views.npz")
+    world = build_world(Scenario(object_dir=str(object_dirs("refrigerator", seed)), robot=RobotConfig(enabled=True)))
     exe = Executive(world, PlanningScene(world), Scanner(world), np.random.default_rng(0))
     mm = lambda key: f[key].astype(float) / 1000.0
     c0 = Scan(mm("c0_points_mm"), f["c0_normals"].astype(float), np.zeros(len(f["c0_normals"]), np.int16),
@@ -146,7 +149,7 @@ def test_the_views_of_an_opened_fridge_do_not_slide_along_its_side_walls(object_
     fit = FittedMotion(str(f["fit_type"]), f["fit_origin"], f["fit_direction"], float(f["fit_range"]), 0.0, np.inf)
     views = [View(mm(f"view{k}_mm"), mm(f"view{k}_mm"), np.zeros(len(f[f"view{k}_mm"]), int), X) for k, X in enumerate(f["X_WC"])]
     placed = exe.registered_to(c0, lambda p: disturbed(fit, f["contact"], p), views)
-    for k, (view, done) in enumerate(zip(views, placed)):
+    for k, (view, done, limit) in enumerate(zip(views, placed, limits_mm)):
         T = done.X_WC @ np.linalg.inv(view.X_WC)
         check = View(mm(f"check{k}_clean_mm"), mm(f"check{k}_points_mm") @ T[:3, :3].T + T[:3, 3], np.zeros(0, int), done.X_WC)
-        assert view_error_mm(check) < 15.0
+        assert view_error_mm(check) < limit
