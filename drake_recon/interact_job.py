@@ -35,8 +35,8 @@ from perception.interaction_rules import rule_labels, sealable
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan, Scanner
 from perception.systems import InteractionSystem, point_cloud
-from planning.executive import FOLLOW_NO_FURTHER, Executive, PullConfig
-from drake_recon.metrics import axis_errors
+from planning.executive import FOLLOW_NO_FURTHER, NO_BASE_POSE, Executive, PullConfig
+from drake_recon.metrics import action_accuracy, axis_errors
 from planning.motion_fit import FittedMotion, disturbed, fit_motion
 from planning.opening import OpeningConfig, opening_direction, opening_path
 from planning.scene import PlanningScene
@@ -234,6 +234,7 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     ta = time.perf_counter()
     path_check = [action.point + action.direction * length for length in exe.config.check_lengths]
     why = exe.reach_action(action.point, action.approach, path_check, c0)
+    entry["executed"] = why != NO_BASE_POSE  # A_action counts the actions the robot executed (action_accuracy)
     if why is not None:
         entry["result"] = f"unreachable: {why}"
         say(f"  {label}: {entry['result']}")
@@ -461,7 +462,8 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS:
                for n, k in moving.items()]
     last_found = max((i for i, a in enumerate(actions) if a.get("opened_part")), default=-1)
     n_true = sum(1 for r in results if not r.get("skipped"))
-    extra = {"A_action": len(found) / len(actions) if actions else 0.0, "n_actions": len(actions), "n_parts_true": n_true,
+    A_action, n_actions = action_accuracy(len(found), actions)
+    extra = {"A_action": A_action, "n_actions": n_actions, "n_skipped_unreachable": len(actions) - n_actions, "n_parts_true": n_true,
              "n_parts_found": len(found), "stop_reason": stop,
              "termination_exact": bool(len(found) == n_true and stop.startswith("terminated") and last_found == len(actions) - 1),
              "infer_s": _mean(t_infer), "actions": actions}

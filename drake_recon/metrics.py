@@ -8,6 +8,14 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 
+def action_accuracy(n_found: int, actions: list[dict]) -> tuple[float, int]:
+    """A_action = k / M, M the actions the robot executed, and M: a candidate the planner finds no base pose for
+    is turned down before anything moves (reported and skipped, ``executed`` False), so it is no action.
+    Entries written before that flag count as executed."""
+    executed = sum(1 for a in actions if a.get("executed", True))
+    return (n_found / executed if executed else 0.0), executed
+
+
 def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     """The paper's CD: mean squared nearest-neighbour distance a->b plus b->a."""
     if len(a) == 0 or len(b) == 0:

@@ -26,7 +26,7 @@ import numpy as np
 from drake_recon.errors import InputError
 from drake_recon.evaluation import Truth
 from drake_recon.interact_job import LoopConfig, _jsonable, _mean
-from drake_recon.metrics import axis_errors
+from drake_recon.metrics import action_accuracy, axis_errors
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.objects.source import DEMO_OBJECT, ObjectSource
 from drake_recon.pictures import mesh_error_picture, model_picture, scan_picture
@@ -232,7 +232,7 @@ def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartMod
     body_row = {"name": "body", "completion": body.how} | truth.surface_errors(body.true_part, body.completed, body.mesh)
     measured = [r for r in parts if "E_comp_cd" in r] + [body_row]
     segs = [r["segmentation"] for r in state.iterations if r.get("result") == "reconstructed"]
-    n_actions = len(state.iterations)
+    A_action, n_actions = action_accuracy(len(found), [r["action"] for r in state.iterations])
     report = {
         "oracle": oracle,
         "note": "ORACLE: actions, segmentation labels and part surfaces came from ground truth" if oracle else
@@ -242,8 +242,9 @@ def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartMod
         "object_source": gt.source if gt.source != "generated" else str((out / "object" / "object.sdf").resolve()),
         "object_scale": gt.object_scale,
         "object_pose_world": gt.source_pose_world,
-        "A_action": len(found) / n_actions if n_actions else 0.0,
+        "A_action": A_action,
         "n_actions": n_actions,
+        "n_skipped_unreachable": len(state.iterations) - n_actions,
         "n_parts_true": n_true,
         "n_parts_found": len(found),
         "n_parts_spurious": sum(1 for p in state.parts if p.true_part is None),

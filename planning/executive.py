@@ -54,6 +54,7 @@ BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or f
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
 FOLLOW_NO_FURTHER = "the robot can follow the fitted motion no further"
 OUT_OF_REACH = "from where the base truly stands the arm cannot reach the pre-contact pose"
+NO_BASE_POSE = "no base pose reaches the approach and the pull"  # planned before anything moves
 LIMP_DAMPING = 5.0  # N s/m at the cup of a limp arm: at the impedance's 40 a door settling on its spring still crept on after 4 s
 LIMP_HOLD = 500.0  # N/m: a limp arm stays stiff across the part's motion
 
@@ -274,13 +275,14 @@ class Executive:
 
     def reach_action(self, point: np.ndarray, approach: np.ndarray, path_check, c0: Scan | None) -> str | None:
         """Drive to a base pose for the action, localise against C0 there, and bring the cup to
-        its pre-contact pose from where the base truly is; returns why it could not, or None. Where
-        the base ended too far off its plan, the pose is planned again from the corrected belief
-        (a short drive, with an error of its own) once."""
+        its pre-contact pose from where the base truly is; returns why it could not, or None (NO_BASE_POSE: the
+        robot has not moved). Where the base ended too far off its plan, the pose is planned again from the
+        corrected belief (a short drive, with an error of its own) once."""
+        why = NO_BASE_POSE
         for _ in range(2):
             q_pre = self.place_and_reach(point, approach, path_check, None if c0 is None else c0.points.mean(0))
             if q_pre is None:
-                return "no base pose reaches the approach and the pull"
+                return why  # the first time nothing moved; the second, the base drove and the arm fell short
             why = self.reach_from(q_pre, point, approach, c0)
             if why != OUT_OF_REACH or c0 is None:
                 return why

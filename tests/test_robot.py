@@ -10,7 +10,9 @@ from drake_recon.robot import ARM_JOINTS, FETCH_SDF, RobotConfig
 from drake_recon.world import Scenario, build_world
 from planning.control import RobotCommand
 from perception.scanning import Scan, Scanner, View, view_error_mm
-from planning.executive import Executive, _planar, register
+from drake_recon.interact_job import Action, execute
+from drake_recon.metrics import action_accuracy
+from planning.executive import NO_BASE_POSE, Executive, _planar, register
 from planning.motion_fit import FittedMotion, disturbed
 from planning.scene import PlanningScene
 from conftest import scan_with
@@ -90,6 +92,18 @@ def test_ik_reaches_the_front_and_toppra_respects_speed_limits(robot_world):
     v = np.array([path.at(t)[1] for t in np.linspace(0, path.duration, 200)])
     assert np.all(np.abs(v) <= scene.v_max * 1.02 + 1e-6)
     np.testing.assert_allclose(path.at(path.duration)[0], q, atol=1e-6)
+
+
+def test_a_candidate_no_base_pose_reaches_is_skipped_and_no_action(robot_world):
+    # Four of oven seed 5's seven candidates (three of them 6-8 cm off the floor) had no base pose reaching them:
+    # counted as actions though the robot never moved for them, they made its A_action 1/7 instead of 1/3.
+    exe = Executive(robot_world, PlanningScene(robot_world), Scanner(robot_world), np.random.default_rng(0))
+    base = exe.q()[exe.base].copy()
+    above = robot_world.X_WO[:3, 3] + np.array([0.0, 0.0, 2.5])  # far over the cabinet, out of the arm's reach
+    o = execute(exe, robot_world, Action(above, np.array([1.0, 0.0, 0.0]), 0.5), None, lambda *_: None, "test")
+    assert o.entry["result"] == f"unreachable: {NO_BASE_POSE}" and o.entry["executed"] is False
+    assert np.allclose(exe.q()[exe.base], base, atol=1e-3)
+    assert action_accuracy(1, [{"executed": True}, o.entry]) == (1.0, 1)
 
 
 def test_registration_recovers_a_planar_pose_error(scanner_of):
