@@ -491,9 +491,9 @@ class Executive:
         (the moved part left out, pairs facing apart dropped: an inner wall seen through the opening lies a
         wall's thickness behind the outer face C0 saw, facing the other way); the first view looks into the
         opening and shares little with C0, so it goes to C0 plus the side views, which saw the same open part
-        and interior. On one pull each of an oven, two dishwashers,
-        a microwave, two fridges and a table the views ended 3.6 mm off on average (largest 16), against
-        32 (77) all together only and 38 (137) one by one only (those two on the unthinned views)."""
+        and interior. On one pull each of an oven, two dishwashers, a microwave, two fridges and a table the
+        views ended 3.6 mm off on average (largest 16), against 32 (77) all together only and 38 (137) one by
+        one only (those two on the unthinned views)."""
         # Each view thinned to REGISTER_VOXEL first: its 40,000 to 140,000 points took half a minute a scan.
         thin = [np.asarray(open3d_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points) for v in views]
         thin_normals = [normals_toward(p, v.X_WC[:3, 3], NORMAL_KNN) for p, v in zip(thin, views)]
