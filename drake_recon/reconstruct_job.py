@@ -132,7 +132,7 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
     from drake_recon.report_page import write_report_page
 
     write_report_page(out, report)
-    say(f"{report['n_parts_found']}/{report['n_parts_true']} parts, A_action {report['A_action']:.2f}, "
+    say(f"{report['n_parts_found']}/{report['n_parts_true']} parts, A_action {report['A_action']:.2f} ({report['n_actions']} actions), "
         f"E_recon CD {report['E_recon_cd']:.2f}, interior coverage {report['interior_coverage']:.2f}, twin CD "
         f"{report['twin_cd']:.2f} -> {out / 'report.html'}")
     return report

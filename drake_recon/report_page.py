@@ -41,11 +41,13 @@ def write_report_page(out: Path, report: dict) -> Path:
         gallery.append(f"<tr><th colspan=4 style='text-align:left'>{what}</th></tr><tr>{''.join(_img(it / s) for s in STAGES)}</tr>")
     stop_map = (f"<h2>The map the loop stopped on</h2><table><tr>{_img(out / 'final_map.png')}</tr></table>\n"
                 if (out / "final_map.png").is_file() else "")
+    n_skipped = report["n_skipped_unreachable"]
+    skipped = f" ({n_skipped} candidates skipped: no base pose reached them)" if n_skipped else ""
     page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>drake-recon: {html.escape(report['object'])}</title>
 <style>body{{font-family:sans-serif;max-width:1400px;margin:auto}} table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:4px;vertical-align:top}}</style></head><body>
 <h1>drake-recon reconstruction of {html.escape(report['object'])}</h1>
-<p><b>{html.escape(report['note'])}</b>. {report['n_parts_found']} of {report['n_parts_true']} parts found in {report['n_actions']} actions;
+<p><b>{html.escape(report['note'])}</b>. {report['n_parts_found']} of {report['n_parts_true']} parts found in {report['n_actions']} actions{skipped};
 loop ended: {html.escape(report['stop_reason'])}. Twin: <code>twin/twin.sdf</code>, <code>twin/twin.urdf</code>; replay: <a href="replay.html">replay.html</a>.</p>
 <table><tr><th>figure</th><th>this run</th><th>paper (Table 1 average)</th></tr>{rows}</table>
 <h2>Input and final model</h2><table><tr>{_img(out / 'c0' / 'scan.png')}{_img(out / 'model.png')}</tr></table>
