@@ -9,9 +9,9 @@ from scipy.spatial.distance import cdist
 
 
 def action_accuracy(n_found: int, actions: list[dict]) -> tuple[float, int]:
-    """A_action = k / M, M the actions the robot executed, and M: a candidate the planner finds no base pose for
+    """A_action = k / M, and M, the actions the robot executed: a candidate the planner finds no base pose for
     is turned down before anything moves (reported and skipped, ``executed`` False), so it is no action.
-    Entries written before that flag count as executed."""
+    Entries written before that flag (a run resumed from an older version) count as executed."""
     executed = sum(1 for a in actions if a.get("executed", True))
     return (n_found / executed if executed else 0.0), executed
 

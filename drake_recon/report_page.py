@@ -42,7 +42,7 @@ def write_report_page(out: Path, report: dict) -> Path:
     stop_map = (f"<h2>The map the loop stopped on</h2><table><tr>{_img(out / 'final_map.png')}</tr></table>\n"
                 if (out / "final_map.png").is_file() else "")
     n_skipped = report["n_skipped_unreachable"]
-    skipped = f" ({n_skipped} candidates skipped: no base pose reached them)" if n_skipped else ""
+    skipped = f", {n_skipped} more skipped (no base pose reaches them)" if n_skipped else ""
     page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>drake-recon: {html.escape(report['object'])}</title>
 <style>body{{font-family:sans-serif;max-width:1400px;margin:auto}} table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:4px;vertical-align:top}}</style></head><body>
