@@ -48,7 +48,7 @@ NORMAL_AGREE_DEG = 60.0  # registration pairs facing farther apart are different
 # Of a registration's information per source point (yaw scaled to metres at the cloud's radius), the least a direction
 # needs to be moved along (``register``'s ``hold_weak``). A fridge view of its hinge-side wall pinned its depth at
 # under 5e-5 and slid 11 cm along it; at 5e-4 to 8e-4 it still ended 7 cm off, and 1.5e-3 held a fridge view that
-# needed to move (8 -> 20 mm).
+# needed to move (9 -> 20 mm).
 WEAK_INFORMATION = 1e-3
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
@@ -491,9 +491,10 @@ class Executive:
         (the moved part left out, pairs facing apart dropped: an inner wall seen through the opening lies a
         wall's thickness behind the outer face C0 saw, facing the other way); the first view looks into the
         opening and shares little with C0, so it goes to C0 plus the side views, which saw the same open part
-        and interior. On one pull each of an oven, two dishwashers, a microwave, two fridges and a table the
-        views ended 3.6 mm off on average (largest 16), against 32 (77) all together only and 38 (137) one by
-        one only (those two on the unthinned views)."""
+        and interior. Before the prior and the hold, on one pull each of an oven, two dishwashers, a microwave,
+        two fridges and a table, the two steps left the views 3.6 mm off on average (largest 16), against 32
+        (77) all together only and 38 (137) one by one only. With both, the recorded views of 11 pulls (3 of
+        them oracle draws) ended 16.1 mm off on average, the eight network pulls' 5.1 (18.3 and 8.2 unheld)."""
         # Each view thinned to REGISTER_VOXEL first: its 40,000 to 140,000 points took half a minute a scan.
         thin = [np.asarray(open3d_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points) for v in views]
         thin_normals = [normals_toward(p, v.X_WC[:3, 3], NORMAL_KNN) for p, v in zip(thin, views)]
@@ -800,7 +801,7 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     use_normals = facing is not None and source_normals is not None
     tree = cKDTree(points)
     centre = src.mean(0)  # turning about the cloud's own centre keeps the yaw and the shift apart
-    scale = np.diag([1.0, 1.0, 1.0 / np.sqrt(np.mean(np.sum((src[:, :2] - centre[:2]) ** 2, axis=1)))])  # yaw to metres
+    metres = np.array([1.0, 1.0, np.sqrt(np.mean(np.sum((src[:, :2] - centre[:2]) ** 2, axis=1)))])  # yaw to metres at the radius
     x = np.zeros(3)
     prior = np.zeros((3, 3)) if prior_sigma is None else _prior_information(prior_sigma, centre[:2] - pivot[:2]) * PRIOR_RESIDUAL_SIGMA**2
     for dist in (max_distance, max_distance / 3, max_distance / 6, max_distance / 12):  # stopped at a third, side views came out a degree off
@@ -819,9 +820,9 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
             H = J.T @ (J * w[:, None])
             step = -np.linalg.solve(H + prior + 1e-9 * np.eye(3), J.T @ (w * r) + prior @ x)
             if hold_weak:
-                information, directions = np.linalg.eigh(scale @ H @ scale / len(src))
+                information, directions = np.linalg.eigh(H / np.outer(metres, metres) / len(src))
                 kept = directions[:, information >= WEAK_INFORMATION]
-                step = scale @ kept @ kept.T @ np.linalg.solve(scale, step)
+                step = kept @ kept.T @ (step * metres) / metres
             x += step
             if np.linalg.norm(step) < 1e-4:
                 break
