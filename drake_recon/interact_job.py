@@ -36,7 +36,7 @@ from perception.sampling import farthest_point_indices
 from perception.scanning import Scan, Scanner
 from perception.systems import InteractionSystem, point_cloud
 from planning.executive import FOLLOW_NO_FURTHER, NO_BASE_POSE, Executive, PullConfig
-from drake_recon.metrics import action_accuracy, axis_errors
+from drake_recon.metrics import action_accuracy, axis_errors, n_executed
 from planning.motion_fit import FittedMotion, disturbed, fit_motion
 from planning.opening import OpeningConfig, opening_direction, opening_path
 from planning.scene import PlanningScene
@@ -425,7 +425,7 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS:
         D = system.GetOutputPort("directions").Eval(sys_context)
         t_infer.append(time.perf_counter() - ti)
         n_hot = hot_count(pts, I, failed, config.selection)
-        if should_stop(n_hot, config.selection, len(actions)):
+        if should_stop(n_hot, config.selection, n_executed(actions)):
             stop = f"terminated: Count(I > {config.selection.T_a}) = {n_hot} < {config.selection.T_c} (candidates left)"
             break
         i = best_candidate(pts, I, failed, config.selection)

@@ -8,11 +8,16 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 
+def n_executed(actions: list[dict]) -> int:
+    """M, the actions the robot executed: a candidate the planner finds no base pose for is turned down before
+    anything moves (reported and skipped, ``executed`` False), so it is no action. Entries written before that
+    flag (a run resumed from an older version) count as executed."""
+    return sum(1 for a in actions if a.get("executed", True))
+
+
 def action_accuracy(n_found: int, actions: list[dict]) -> tuple[float, int]:
-    """A_action = k / M, and M, the actions the robot executed: a candidate the planner finds no base pose for
-    is turned down before anything moves (reported and skipped, ``executed`` False), so it is no action.
-    Entries written before that flag (a run resumed from an older version) count as executed."""
-    executed = sum(1 for a in actions if a.get("executed", True))
+    """A_action = k / M, and M (n_executed)."""
+    executed = n_executed(actions)
     return (n_found / executed if executed else 0.0), executed
 
 

@@ -18,7 +18,7 @@ from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
 from drake_recon.evaluation import Truth
 from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _drop_near, _jsonable, execute, oracle_actions
-from drake_recon.metrics import mean_iou, segmentation_accuracy
+from drake_recon.metrics import mean_iou, n_executed, segmentation_accuracy
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
 from perception.action_selection import best_candidate, hot_count, should_stop
 from perception.cloud_update import Cloud, masked_exterior, opened_amount, part_cloud, update_static
@@ -206,7 +206,7 @@ class Loop:
         failed = [np.asarray(p) for p in state.failed]
         n_hot = hot_count(pts, I, failed, self.loop.selection)
         eye = self.to_norm(self.c0.camera_poses[0][:3, 3])
-        if should_stop(n_hot, self.loop.selection, k):
+        if should_stop(n_hot, self.loop.selection, n_executed([r["action"] for r in state.iterations])):
             why = f"terminated: Count(I > {self.loop.selection.T_a:.2f}) = {n_hot} < {self.loop.selection.T_c} (candidates left)"
             # The map the loop stopped on, for the report: why no (further) part was tried.
             interactability_picture(self.to_norm(pts), I, None, None, eye, self.out / "final_map.png", f"I{k}, the loop stopped: {why}")

@@ -36,11 +36,12 @@ def hot_count(points: np.ndarray, I: np.ndarray, failed: list[np.ndarray], confi
     return int(np.count_nonzero((I > config.T_a) & live(points, failed, config)))
 
 
-def should_stop(n_hot: int, config: SelectionConfig, n_actions: int) -> bool:
-    """The paper's test (step 10), which follows an iteration's update: the first map always gets its best
-    pull, so a part whose map stays under T_a is still tried once (both test trash cans' maps peaked at 0.09 on
-    their lids, T_a 0.40)."""
-    return n_actions > 0 and n_hot < config.T_c
+def should_stop(n_hot: int, config: SelectionConfig, n_executed: int) -> bool:
+    """The paper's test (step 10), which follows an iteration's update: until the robot has executed a pull the
+    map gets its best one, so a part whose map stays under T_a is still tried once (both test trash cans' maps
+    peaked at 0.09 on their lids, T_a 0.40), and candidates no base pose reaches (skipped, not executed) do not
+    use that try up."""
+    return n_executed > 0 and n_hot < config.T_c
 
 
 def best_candidate(points: np.ndarray, I: np.ndarray, failed: list[np.ndarray], config: SelectionConfig) -> int | None:

@@ -5,6 +5,7 @@ import torch
 from drake_recon.cli import main
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
+from drake_recon.metrics import n_executed
 from perception.action_selection import SelectionConfig, best_candidate, hot_count, should_stop
 from perception.backbone import BackboneConfig, PointBackbone, ball_query
 from perception.interaction_data import InteractionDataConfig, object_states
@@ -68,6 +69,8 @@ def test_selection_drops_near_failures_and_terminates():
     assert best_candidate(pts, I, [pts[0], pts[2]], cfg) is None
     assert should_stop(29, cfg, 1) and not should_stop(30, cfg, 1)
     assert not should_stop(0, cfg, 0)  # the first map always gets its best pull
+    # ... and a candidate no base pose reached was skipped, not executed: it does not use that pull up.
+    assert not should_stop(0, cfg, n_executed([{"executed": False}])) and should_stop(0, cfg, n_executed([{"executed": False}, {}]))
     hot = np.column_stack([np.linspace(0.0, 0.2, 40), np.zeros(40), np.zeros(40)])  # 40 hot points 5.1 mm apart
     assert hot_count(hot, np.full(40, 0.9), [], cfg) == 40
     assert hot_count(hot, np.full(40, 0.9), [hot[20]], cfg) == 21  # a failed pull drops its neighbours from the count
