@@ -31,7 +31,7 @@ from drake_recon.world import LOOP_TIME_STEP, Scenario, World, build_world
 from perception.action_selection import SelectionConfig, best_candidate, hot_count, should_stop
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
-from perception.interaction_rules import rule_labels, sealable
+from perception.interaction_rules import on_face, rule_labels, sealable
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan, Scanner
 from perception.systems import InteractionSystem, point_cloud
@@ -228,18 +228,20 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     ``while_open`` runs with the part left open and the cup let go (the reconstruction scans the
     opened state there) and returns the scan it took, or None; the robot then comes back to where
     it let go, localises against that scan (if any), seals again and pushes the part back."""
-    entry = {"point": action.point.tolist(), "direction": action.direction.tolist(), "score": action.score,
+    # The cup aims at the face the scan measured around the point, not at the point itself.
+    contact = action.point if c0 is None else on_face(c0.points.astype(float), c0.normals.astype(float), action.point)
+    entry = {"point": action.point.tolist(), "contact": contact.tolist(), "direction": action.direction.tolist(), "score": action.score,
              **({} if action.normal is None else {"normal": action.normal.tolist()})}
     o = Outcome(entry)
     ta = time.perf_counter()
-    path_check = [action.point + action.direction * length for length in exe.config.check_lengths]
-    why = exe.reach_action(action.point, action.approach, path_check, c0)
+    path_check = [contact + action.direction * length for length in exe.config.check_lengths]
+    why = exe.reach_action(contact, action.approach, path_check, c0)
     entry["executed"] = why != NO_BASE_POSE  # A_action counts the actions the robot executed (action_accuracy)
     if why is not None:
         entry["result"] = f"unreachable: {why}"
         say(f"  {label}: {entry['result']}")
         return o
-    body = exe.approach_and_seal(action.point, action.approach)
+    body = exe.approach_and_seal(contact, action.approach)
     o.timing["approach_s"] = time.perf_counter() - ta
     if body is None:
         entry["result"] = "no seal: the cup found no surface within 1 cm"

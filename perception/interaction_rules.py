@@ -87,6 +87,24 @@ def sealable(points: np.ndarray, normals: np.ndarray, part_ids: np.ndarray | Non
     return ok
 
 
+def on_face(points: np.ndarray, normals: np.ndarray, p: np.ndarray, radius: float = CUP_PATCH) -> np.ndarray:
+    """``p``, a point of the cloud (``points``, ``normals``), moved along its patch's mean normal onto the
+    patch's median plane: where the cup meets the face. One scanned point stands up to 2 cm off its face
+    (the depth noise at 2.6 m is ~7 mm), and the network favours such points: storage seed 0's best one
+    stood 2.1 cm out of its door, and the cup, aimed at it, found no surface. ``p`` as it is where the
+    patch holds too few points to tell a plane."""
+    p = np.asarray(p, float)
+    nb = cKDTree(points).query_ball_point(p, 2 * radius)  # a ball of the patch's radius misses a face 2 cm away
+    n = normals[nb].mean(0) if nb else np.zeros(3)
+    if np.linalg.norm(n) < 1e-6:
+        return p
+    n /= np.linalg.norm(n)
+    rel = points[nb] - p
+    along = rel @ n
+    across = np.linalg.norm(rel - along[:, None] * n, axis=1) < radius  # the patch the cup covers, seen along the face's normal
+    return p + float(np.median(along[across])) * n if across.sum() >= 4 else p
+
+
 def rule_labels(points: np.ndarray, normals: np.ndarray, part_ids: np.ndarray, joints: dict, ok: np.ndarray,
                 rng: np.random.Generator, n_dirs: int = 10) -> tuple[np.ndarray, np.ndarray]:
     """Directions (N, K, 3) and scores (N, K) in [0, 1] for every point of a cloud.

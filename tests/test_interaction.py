@@ -10,7 +10,7 @@ from perception.action_selection import SelectionConfig, best_candidate, hot_cou
 from perception.backbone import BackboneConfig, PointBackbone, ball_query
 from perception.interaction_data import InteractionDataConfig, object_states
 from perception.interaction_net import InteractionNet, InteractionNetConfig
-from perception.interaction_rules import cone_directions, raw_scores
+from perception.interaction_rules import cone_directions, on_face, raw_scores
 from perception.systems import InteractionSystem, point_cloud
 from perception.train_interaction import TrainConfig, calibrate_T_a, train, warm_start
 
@@ -58,6 +58,18 @@ def test_backbone_gives_every_point_a_feature_and_ball_query_respects_the_radius
     idx = ball_query(xyz[:, :10], xyz, 0.05, 16)
     d = (torch.gather(xyz, 1, idx.reshape(2, -1, 1).expand(-1, -1, 3)).reshape(2, 10, 16, 3) - xyz[:, :10, None]).norm(dim=-1)
     assert (d <= 0.05 + 1e-6).all()
+
+
+def test_the_cup_aims_at_the_face_around_a_point_not_at_a_noisy_point():
+    rng = np.random.default_rng(0)
+    g = np.arange(0.0, 0.2, 0.015)
+    face = np.column_stack([*(a.ravel() for a in np.meshgrid(g, g)), rng.normal(0, 0.007, g.size**2)])  # the sensor's noise at 2.6 m
+    out = np.array([[0.1, 0.1, 0.021]])  # a point standing 2.1 cm off its face (storage seed 0's door)
+    lone = np.array([[0.5, 0.5, 0.3]])
+    points = np.concatenate([face, out, lone])
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1)) + rng.normal(0, 0.05, (len(points), 3))
+    assert abs(on_face(points, normals, out[0])[2]) < 0.007
+    assert np.allclose(on_face(points, normals, lone[0]), lone[0])  # no patch to tell a plane: as it is
 
 
 def test_selection_drops_near_failures_and_terminates():
