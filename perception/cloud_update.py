@@ -30,6 +30,7 @@ PART_MASK_MARGIN = 0.02
 # PANEL_THICKNESS (m; under a panel's thickness, so one face wins), and its normal stands at least
 # PANEL_ACROSS_AXIS (sine) off the hinge's direction, as a plane holding the hinge does.
 PANEL_INLIERS, PANEL_THICKNESS, PANEL_ACROSS_AXIS = 0.2, 0.005, 0.8
+REFITS = 3  # least-squares refits of the best RANSAC plane, each to the points within the threshold of the last
 
 
 @dc.dataclass
@@ -111,7 +112,7 @@ def opened_amount(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray
 
 
 def panel_angle(p0: np.ndarray, p1: np.ndarray, direction: np.ndarray, near: float) -> float | None:
-    """The angle about ``direction`` from P0's dominant plane to P1's (Open3D's RANSAC), the one of the
+    """The angle about ``direction`` from P0's dominant plane to P1's (``dominant_plane``), the one of the
     two that a plane's unsigned normal leaves nearest ``near``; None where either cloud holds no
     panel (under PANEL_INLIERS of its points on one plane, or a plane across the axis). A door's or
     lid's panel turns by the opened angle whichever face each scan saw, while matching points pulls
@@ -120,14 +121,34 @@ def panel_angle(p0: np.ndarray, p1: np.ndarray, direction: np.ndarray, near: flo
     d = np.asarray(direction, float) / np.linalg.norm(direction)
     normals = []
     for points in (p0, p1):
-        o3d.utility.random.seed(0)  # RANSAC draws from Open3D's own generator: seeded, the figure repeats
-        plane, inliers = open3d_cloud(points).segment_plane(PANEL_THICKNESS, 3, 500, probability=0.9999)
-        n = np.asarray(plane[:3]) - d * np.dot(plane[:3], d)
-        if len(inliers) < PANEL_INLIERS * len(points) or np.linalg.norm(n) < PANEL_ACROSS_AXIS:
+        normal, n_inliers = dominant_plane(np.asarray(points, float), PANEL_THICKNESS)
+        n = normal - d * np.dot(normal, d)
+        if n_inliers < PANEL_INLIERS * len(points) or np.linalg.norm(n) < PANEL_ACROSS_AXIS:
             return None
         normals.append(n / np.linalg.norm(n))
     a = np.arctan2(np.dot(np.cross(*normals), d), np.dot(*normals))
     return float(a + np.pi * np.round((near - a) / np.pi))
+
+
+def dominant_plane(points: np.ndarray, threshold: float, iterations: int = 500, seed: int = 0) -> tuple[np.ndarray, int]:
+    """The unit normal of the plane most ``points`` lie within ``threshold`` of (RANSAC over seeded triples,
+    refitted to its inliers by least squares) and how many lie there. By hand, because Open3D 0.20's seeded
+    ``segment_plane`` draws its triples from threads sharing one generator: under load it gave two planes 0.8
+    degrees apart on one lid's points from run to run (trash can seed 0's opened angle came out 0.44 apart)."""
+    rng = np.random.default_rng(seed)
+    triples = points[rng.integers(0, len(points), (iterations, 3))]
+    n = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
+    length = np.linalg.norm(n, axis=1)
+    n, o = n[length > 1e-12] / length[length > 1e-12, None], triples[length > 1e-12, 0]
+    if not len(n):
+        return np.array([0.0, 0.0, 1.0]), 0
+    near = np.abs(points @ n.T - np.einsum("kc,kc->k", o, n)) < threshold  # (points, hypotheses)
+    inliers = near[:, int(np.argmax(near.sum(0)))]
+    for _ in range(REFITS):
+        c = points[inliers].mean(0)
+        normal = np.linalg.svd(points[inliers] - c)[2][-1]
+        inliers = np.abs((points - c) @ normal) < threshold
+    return normal, int(inliers.sum())
 
 
 def open3d_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:

@@ -11,7 +11,8 @@ from drake_recon.cli import main
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
-from perception.cloud_update import Cloud, masked_exterior, merge, opened_amount, panel_angle, part_cloud, undo_motion, update_static
+from perception.cloud_update import (PANEL_THICKNESS, Cloud, dominant_plane, masked_exterior, merge, opened_amount, panel_angle, part_cloud,
+                                     undo_motion, update_static)
 from perception.segmentation_data import MOVING, REVEALED, STATIC, SegmentationDataConfig, make_pair, object_pairs
 from perception.segmentation_net import VARIANTS, SegmentationNet, SegmentationNetConfig
 from perception.systems import SegmentationSystem, point_cloud
@@ -243,3 +244,19 @@ def test_shipped_weights_load_with_their_card(variant):
     assert (MODELS_DIR / MODEL_FILES[variant]).with_suffix(".md").is_file()
     if variant == "full":
         assert net.card["metrics"]["A_seg_start"] > 0.9 and net.card["metrics"]["mIoU_end"] > 0.8
+
+
+def test_the_dominant_plane_is_one_face_of_a_panel_and_the_same_every_time():
+    """A panel seen from both faces 2 cm apart, with a handle's points standing out: the plane is one face,
+    refitted to it, and the same on every call (Open3D's seeded RANSAC was not, under load)."""
+    rng = np.random.default_rng(3)
+    normal = np.array([np.cos(0.3), np.sin(0.3), 0.0])
+    u, v = np.array([-np.sin(0.3), np.cos(0.3), 0.0]), np.array([0.0, 0.0, 1.0])
+    face = rng.uniform(0, 0.5, (900, 1)) * u + rng.uniform(0, 0.8, (900, 1)) * v
+    back = rng.uniform(0, 0.5, (300, 1)) * u + rng.uniform(0, 0.8, (300, 1)) * v - 0.02 * normal
+    handle = 0.25 * u + rng.uniform(0.3, 0.5, (60, 1)) * v + 0.04 * normal
+    points = np.concatenate([face, back, handle]) + rng.normal(0, 0.002, (1260, 3))
+    found, n_inliers = dominant_plane(points, PANEL_THICKNESS)
+    assert np.degrees(np.arccos(abs(found @ normal))) < 0.5 and 700 < n_inliers < 950  # the front face, not the back
+    again = dominant_plane(points, PANEL_THICKNESS)
+    assert np.array_equal(found, again[0]) and n_inliers == again[1]
