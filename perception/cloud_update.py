@@ -133,8 +133,8 @@ def panel_angle(p0: np.ndarray, p1: np.ndarray, direction: np.ndarray, near: flo
 def dominant_plane(points: np.ndarray, threshold: float, iterations: int = 500, seed: int = 0) -> tuple[np.ndarray, int]:
     """The unit normal of the plane most ``points`` lie within ``threshold`` of (RANSAC over seeded triples,
     refitted to its inliers by least squares) and how many lie there. By hand, because Open3D 0.20's seeded
-    ``segment_plane`` draws its triples from threads sharing one generator: under load it gave two planes 0.8
-    degrees apart on one lid's points from run to run (trash can seed 0's opened angle came out 0.44 apart)."""
+    ``segment_plane`` does not repeat: four copies of one call on trash can seed 0's lid points, run at once,
+    gave two planes 0.8 degrees apart, and two runs of that can gave opened angles 0.44 degrees apart."""
     rng = np.random.default_rng(seed)
     triples = points[rng.integers(0, len(points), (iterations, 3))]
     n = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
@@ -143,8 +143,11 @@ def dominant_plane(points: np.ndarray, threshold: float, iterations: int = 500, 
     if not len(n):
         return np.array([0.0, 0.0, 1.0]), 0
     near = np.abs(points @ n.T - np.einsum("kc,kc->k", o, n)) < threshold  # (points, hypotheses)
-    inliers = near[:, int(np.argmax(near.sum(0)))]
+    best = int(np.argmax(near.sum(0)))
+    normal, inliers = n[best], near[:, best]
     for _ in range(REFITS):
+        if inliers.sum() < 3:
+            break
         c = points[inliers].mean(0)
         normal = np.linalg.svd(points[inliers] - c)[2][-1]
         inliers = np.abs((points - c) @ normal) < threshold
