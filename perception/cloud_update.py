@@ -134,7 +134,7 @@ def dominant_plane(points: np.ndarray, threshold: float, iterations: int = 500, 
     """The unit normal of the plane most ``points`` lie within ``threshold`` of (RANSAC over seeded triples,
     refitted to its inliers by least squares) and how many lie there. By hand, because Open3D 0.20's seeded
     ``segment_plane`` does not repeat: four copies of one call on trash can seed 0's lid points, run at once,
-    gave two planes 0.8 degrees apart, and two runs of that can gave opened angles 0.44 degrees apart."""
+    gave two planes 0.97 degrees apart, and two runs of that can gave opened angles 0.44 degrees apart."""
     rng = np.random.default_rng(seed)
     triples = points[rng.integers(0, len(points), (iterations, 3))]
     n = np.cross(triples[:, 1] - triples[:, 0], triples[:, 2] - triples[:, 0])
