@@ -234,7 +234,11 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
              **({} if action.normal is None else {"normal": action.normal.tolist()})}
     o = Outcome(entry)
     ta = time.perf_counter()
-    path_check = [contact + action.direction * length for length in exe.config.check_lengths]
+    informed = exe.opening.mode == "informed"
+    pull_m = exe.opening.first_pull_m if informed else np.inf
+    # The arm alone need follow only the pull it makes (one check step past it): the informed opening
+    # drives the base. A 0.3 m check on a low fridge handle chose a base the press could not reach from.
+    path_check = [contact + action.direction * length for length in exe.config.check_lengths if length < pull_m + 0.05]
     why = exe.reach_action(contact, action.approach, path_check, c0)
     entry["executed"] = why != NO_BASE_POSE  # A_action counts the actions the robot executed (action_accuracy)
     if why is not None:
@@ -250,8 +254,7 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
         return o
     entry["attached_to"] = body
     tp = time.perf_counter()
-    informed = exe.opening.mode == "informed"
-    rec = exe.pull(action.direction, exe.opening.first_pull_m if informed else np.inf, action.normal)
+    rec = exe.pull(action.direction, pull_m, action.normal)
     o.timing["pull_s"] = time.perf_counter() - tp
     o.q_open = world.joint_positions(exe.context)
     # The robot judges the pull by its own cup path, never by the simulator's joint.
@@ -452,7 +455,11 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS:
             continue
         if name and share[name] > 0.01:
             masked |= c0.part_ids == moving[name]  # GROUND-TRUTH mask: this job scans no opened state
-            if o.entry["opened_part"] and name not in found:
+            if name in found:
+                # The mask missed the point: labelled by the face it lay on (storage seed 5: a door's top edge
+                # under a drawer), it sealed on the drawer found before, and was chosen again 13 times.
+                failed.append(action.point)
+            elif o.entry["opened_part"]:
                 found[name] = _fitted_part(gt, gt.parts[moving[name]], [o.entry], o, t0)
                 say(f"  found {name} ({len(found)} parts so far)")
         else:

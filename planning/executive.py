@@ -78,7 +78,7 @@ class PullConfig:
     # Standing to the side lets the pull sweep across the arm's workspace instead of folding it.
     base_distances: tuple = (0.95, 0.8, 1.1, 0.65)
     base_offsets: tuple = (0.0, 0.3, -0.3, 0.5, -0.5)
-    check_lengths: tuple = (0.1, 0.2, 0.3)  # m along the pull that must be reachable from the base
+    check_lengths: tuple = (0.05, 0.1, 0.15, 0.2, 0.3)  # m along the pull that must be reachable from the base
 
 
 @dc.dataclass
@@ -267,11 +267,19 @@ class Executive:
                 box = ((base[0] - 0.1, base[0] + 0.1), (base[1] - 0.1, base[1] + 0.1),
                        (q_seed[idx["base_theta_joint"]] - 0.6, q_seed[idx["base_theta_joint"]] + 0.6))
                 q_pre = self.scene.solve_ik(pre, -d, q_seed, base_box=box)
-                if q_pre is None:
+                if q_pre is None or not self.can_press(q_pre, point, d):
                     continue
                 if self.scene.follow(q_pre, path_check, -d) is not None:
                     return q_pre
         return None
+
+    def can_press(self, q: np.ndarray, point: np.ndarray, approach: np.ndarray) -> bool:
+        """Whether the arm, from ``q``'s base and torso, reaches the deepest press of ``approach_and_seal``
+        with the cup within the approach's 10 degrees. A base at the edge of the arm's reach stalls the
+        press on a straight elbow short of the face (refrigerator seed 5: 1.7 cm short, no seal)."""
+        deepest = point - (PAPER.press_depth + self.config.search_depth) * np.asarray(approach, float)
+        return self.scene.solve_ik(deepest, -np.asarray(approach, float), q, fix_base=True, min_distance=0.0,
+                                   angle_tol_deg=10.0, q_nominal=q) is not None
 
     def reach_action(self, point: np.ndarray, approach: np.ndarray, path_check, c0: Scan | None) -> str | None:
         """Drive to a base pose for the action, localise against C0 there, and bring the cup to
@@ -312,7 +320,7 @@ class Executive:
         q_fixed = self.scene.solve_ik(pre, -d, seed, fix_base=True, q_nominal=seed)
         if q_fixed is None:
             q_fixed = self.scene.solve_ik(pre, -d, seed, fix_base=True, q_nominal=seed, angle_tol_deg=10.0)
-        if q_fixed is None:
+        if q_fixed is None or not self.can_press(q_fixed, point, d):
             return OUT_OF_REACH
         # Come in along the approach axis from farther out, so the arm does not sweep over the part.
         q_out = self.scene.solve_ik(pre + APPROACH_OUT * d, -d, q_fixed, fix_base=True, q_nominal=q_fixed)

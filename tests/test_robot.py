@@ -106,6 +106,28 @@ def test_a_candidate_no_base_pose_reaches_is_skipped_and_no_action(robot_world):
     assert action_accuracy(1, [{"executed": True}, o.entry]) == (1.0, 1)
 
 
+def test_a_base_from_which_the_arm_just_reaches_the_pre_contact_pose_cannot_press(robot_world):
+    # Refrigerator seed 5: a base chosen so the arm could follow a 0.3 m pull left the press stalled on a
+    # straight elbow 1.7 cm short of the door, and the cup never sealed.
+    exe = Executive(robot_world, PlanningScene(robot_world), Scanner(robot_world), np.random.default_rng(0))
+    front = np.asarray(robot_world.gt.bounds_world)[1][0]
+    point, d = np.array([front, 0.0, 0.6]), np.array([1.0, 0.0, 0.0])
+    pre = point + exe.config.approach_offset * d
+
+    def reach_from(distance):
+        q = exe.q()
+        q[exe.base] = [front + distance, 0.0, np.pi]
+        return exe.scene.solve_ik(pre, -d, q, fix_base=True)
+
+    near, far = 0.6, 1.6
+    assert reach_from(near) is not None and reach_from(far) is None
+    for _ in range(10):  # the farthest base the pre-contact pose is reached from, to 1 mm
+        mid = (near + far) / 2
+        near, far = (mid, far) if reach_from(mid) is not None else (near, mid)
+    assert not exe.can_press(reach_from(near), point, d)
+    assert exe.can_press(reach_from(near - 0.1), point, d)
+
+
 def test_registration_recovers_a_planar_pose_error(scanner_of):
     scan, _ = scan_with(scanner_of("refrigerator", 1), {})
     truth = _planar(np.array([0.03, -0.02, np.deg2rad(1.5)]))
