@@ -236,9 +236,7 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     ta = time.perf_counter()
     informed = exe.opening.mode == "informed"
     pull_m = exe.opening.first_pull_m if informed else np.inf
-    # The arm alone need follow only the pull it makes (one check step past it): the informed opening
-    # drives the base. A 0.3 m check on a low fridge handle chose a base the press could not reach from.
-    path_check = [contact + action.direction * length for length in exe.config.check_lengths if length < pull_m + 0.05]
+    path_check = [contact + action.direction * length for length in exe.config.lengths_to_check(pull_m)]
     why = exe.reach_action(contact, action.approach, path_check, c0)
     entry["executed"] = why != NO_BASE_POSE  # A_action counts the actions the robot executed (action_accuracy)
     if why is not None:

@@ -173,7 +173,7 @@ def model_picture(meshes: list, axes: list[tuple[np.ndarray, np.ndarray, str]], 
     plt.close(fig)
 
 
-REACH_COLORS = ("#2ca02c", "#d62728", "#ff7f0e", "#9467bd")  # reachable, no approach IK, cannot follow, effort
+REACH_COLORS = ("#2ca02c", "#d62728", "#ff7f0e", "#9467bd", "#8c564b")  # as REASONS: reachable, no approach IK, cannot follow, effort, cannot press
 
 
 def reach_picture(footprint: np.ndarray, maps: list, labels: list[str], out: Path, title: str = "") -> None:

@@ -11,6 +11,7 @@ heights along its face x base distances in front, pulled along the face normal.
 from __future__ import annotations
 
 import csv
+import dataclasses as dc
 import json
 import sys
 import time
@@ -30,7 +31,7 @@ from planning.scene import PlanningScene
 
 SPREAD = 0.1  # m between the action points studied on one part
 SWEEP_LATERALS = (0.0, 0.3, -0.3)  # m beside the point that a sweep's base may stand at one distance
-_FAILURE_ORDER = (0, 3, 2, 1)  # reached; else the check that got furthest (efforts, then following the pull, then the approach)
+_FAILURE_ORDER = (0, 3, 2, 4, 1)  # reached; else the check that got furthest (efforts, following the pull, the press, the approach)
 
 
 def reach(source: ObjectSource, out: Path, points_per_part: int = 2, sweep: bool = False, config: ReachConfig | None = None,
@@ -70,7 +71,7 @@ def reach(source: ObjectSource, out: Path, points_per_part: int = 2, sweep: bool
         footprint = scan.points[scan.points[:, 2] < np.quantile(scan.points[:, 2], 0.9)]
         report = _write_maps(actions, maps, footprint, scan.points, out, source.describe())
     report |= {"object": source.describe(), "actions_from": "ground truth (the rule's best pulls on each part)",
-               "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(study.config).items()},
+               "config": dc.asdict(study.config),
                "wall_s": time.perf_counter() - t_start}
     (out / "reach.json").write_text(json.dumps(report, indent=1) + "\n")
     say(f"{report['summary']} -> {out / 'reach.json'}")

@@ -80,6 +80,17 @@ class PullConfig:
     base_offsets: tuple = (0.0, 0.3, -0.3, 0.5, -0.5)
     check_lengths: tuple = (0.05, 0.1, 0.15, 0.2, 0.3)  # m along the pull that must be reachable from the base
 
+    @property
+    def deepest_press(self) -> float:
+        """m past the point that ``approach_and_seal`` presses at most."""
+        return PAPER.press_depth + self.search_depth
+
+    def lengths_to_check(self, pull_m: float) -> tuple:
+        """Of ``check_lengths``, those the arm alone must follow for a pull of ``pull_m``, one step past it: the
+        informed opening drives the base. A 0.3 m check for its 0.12 m first pull admitted only bases 1.1 m
+        off a low fridge door, where the press could not reach the door."""
+        return tuple(length for length in self.check_lengths if length < pull_m + 0.05)
+
 
 @dc.dataclass
 class PullRecord:
@@ -274,12 +285,8 @@ class Executive:
         return None
 
     def can_press(self, q: np.ndarray, point: np.ndarray, approach: np.ndarray) -> bool:
-        """Whether the arm, from ``q``'s base and torso, reaches the deepest press of ``approach_and_seal``
-        with the cup within the approach's 10 degrees. A base at the edge of the arm's reach stalls the
-        press on a straight elbow short of the face (refrigerator seed 5: 1.7 cm short, no seal)."""
-        deepest = point - (PAPER.press_depth + self.config.search_depth) * np.asarray(approach, float)
-        return self.scene.solve_ik(deepest, -np.asarray(approach, float), q, fix_base=True, min_distance=0.0,
-                                   angle_tol_deg=10.0, q_nominal=q) is not None
+        """Whether the arm, from ``q``'s base and torso, reaches the deepest press of ``approach_and_seal``."""
+        return self.scene.reaches_press(q, point, approach, self.config.deepest_press)
 
     def reach_action(self, point: np.ndarray, approach: np.ndarray, path_check, c0: Scan | None) -> str | None:
         """Drive to a base pose for the action, localise against C0 there, and bring the cup to

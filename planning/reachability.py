@@ -2,8 +2,9 @@
 
 For one action (a point and a pull direction) and one base position: IK of the pre-contact
 pose with the base there (turning up to 0.6 rad from facing the point, torso free, joint
-limits, 1 cm clearance from the object), warm-
-started IK along the intended pull (10, 20, 30 cm) clear of the joint limits, and the static
+limits, 1 cm clearance from the object), IK of the executive's deepest press, warm-started
+IK along as much of the pull as the arm alone makes (the executive's check lengths for the
+informed opening's first pull) clear of the joint limits, and the static
 joint torques of holding the pull force against gravity at every one of those poses within
 the effort limits. Pure planning on the planner's kinematic model: nothing is simulated.
 """
@@ -17,9 +18,12 @@ import numpy as np
 from pydrake.multibody.tree import JacobianWrtVariable
 
 from drake_recon.robot import ARM_JOINTS, BASE_JOINTS, CUP_FRAME, READY_ARM
+from planning.executive import PullConfig
+from planning.opening import OpeningConfig
 from planning.scene import PlanningScene
 
-REASONS = ("reachable", "no IK for the approach", "the arm cannot follow the pull", "over an effort limit")
+REASONS = ("reachable", "no IK for the approach", "the arm cannot follow the pull", "over an effort limit",
+           "the arm cannot press")
 
 
 @dc.dataclass
@@ -28,8 +32,8 @@ class ReachConfig:
     distance_max: float = 1.4
     lateral_max: float = 0.8  # m to either side
     step: float = 0.1  # m between base poses
-    approach_offset: float = 0.06  # m; as the executive's pre-contact pose
-    lengths: tuple = (0.1, 0.2, 0.3)  # m of the pull that must be followed
+    pull: PullConfig = dc.field(default_factory=PullConfig)  # the executive's approach, press and pull checks
+    pull_m: float = OpeningConfig().first_pull_m  # m the arm pulls alone (inf: the paper's single pull)
     pull_force: float = 20.0  # N held along the pull (half the cup's holding limit)
     yaw_free: float = 0.6  # rad either side of facing the point that the base may turn (as the executive's placement)
 
@@ -83,10 +87,12 @@ class Reachability:
         for j, v in zip(ARM_JOINTS, READY_ARM):
             q[idx[j]] = v
         box = ((base[0], base[0]), (base[1], base[1]), (base[2] - c.yaw_free, base[2] + c.yaw_free))  # a position; the base may turn
-        q_pre = self.scene.solve_ik(point + c.approach_offset * d, -d, q, base_box=box)
+        q_pre = self.scene.solve_ik(point + c.pull.approach_offset * d, -d, q, base_box=box)
         if q_pre is None:
             return 1, float("nan")
-        path = self.scene.follow(q_pre, [point + d * length for length in c.lengths], -d)
+        if not self.scene.reaches_press(q_pre, point, d, c.pull.deepest_press):
+            return 4, float("nan")
+        path = self.scene.follow(q_pre, [point + d * length for length in c.pull.lengths_to_check(c.pull_m)], -d)
         if path is None:
             return 2, float("nan")
         margin = min(self.effort_margin(qp, d) for qp in [q_pre, *path])

@@ -150,6 +150,13 @@ class PlanningScene:
             return None
         return result.GetSolution(q)[s:s + self.n]
 
+    def reaches_press(self, q: np.ndarray, point: np.ndarray, approach: np.ndarray, depth: float) -> bool:
+        """Whether the arm, from ``q``'s base and torso, brings the cup ``depth`` past ``point`` against
+        ``approach`` within the approach's 10 degrees. From a base at the edge of the arm's reach the press
+        stalled on a straight elbow short of the face (refrigerator seed 5: 1.7 cm short, no seal)."""
+        d = np.asarray(approach, float)
+        return self.solve_ik(point - depth * d, -d, q, fix_base=True, min_distance=0.0, angle_tol_deg=10.0, q_nominal=q) is not None
+
     def follow(self, q_start: np.ndarray, points, cup_axis: np.ndarray, max_step: float = 0.6, margin: float = 0.08) -> list | None:
         """The robot q's along ``points`` from ``q_start`` with the base fixed (warm-started IK, each
         solution close to the last and clear of the joint limits), or None where the arm cannot follow."""
