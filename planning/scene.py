@@ -153,7 +153,7 @@ class PlanningScene:
     def reaches_press(self, q: np.ndarray, point: np.ndarray, approach: np.ndarray, depth: float) -> bool:
         """Whether the arm, from ``q``'s base and torso, brings the cup ``depth`` past ``point`` against
         ``approach`` within the approach's 10 degrees. From a base at the edge of the arm's reach the press
-        stalled on a straight elbow short of the face (refrigerator seed 5: 1.7 cm short, no seal)."""
+        stalled on a straight elbow short of the face (refrigerator seed 5: 1.1 cm short at the deeper press, no seal)."""
         d = np.asarray(approach, float)
         return self.solve_ik(point - depth * d, -d, q, fix_base=True, min_distance=0.0, angle_tol_deg=10.0, q_nominal=q) is not None
 

@@ -108,7 +108,7 @@ def test_a_candidate_no_base_pose_reaches_is_skipped_and_no_action(robot_world):
 
 def test_a_base_from_which_the_arm_just_reaches_the_pre_contact_pose_cannot_press(robot_world):
     # Refrigerator seed 5: a base chosen so the arm could follow a 0.3 m pull left the press stalled on a
-    # straight elbow 1.7 cm short of the door, and the cup never sealed.
+    # straight elbow 1.1 cm short of the door, and the cup never sealed.
     exe = Executive(robot_world, PlanningScene(robot_world), Scanner(robot_world), np.random.default_rng(0))
     front = np.asarray(robot_world.gt.bounds_world)[1][0]
     point, d = np.array([front, 0.0, 0.6]), np.array([1.0, 0.0, 0.0])
