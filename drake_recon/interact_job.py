@@ -236,8 +236,8 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     ta = time.perf_counter()
     informed = exe.opening.mode == "informed"
     pull_m = exe.opening.first_pull_m if informed else np.inf
-    path_check = [contact + action.direction * length for length in exe.config.lengths_to_check(pull_m)]
-    why = exe.reach_action(contact, action.approach, path_check, c0)
+    path_checks = [[contact + action.direction * length for length in lengths] for lengths in exe.config.pull_checks(pull_m)]
+    why = exe.reach_action(contact, action.approach, path_checks, c0)
     entry["executed"] = why != NO_BASE_POSE  # A_action counts the actions the robot executed (action_accuracy)
     if why is not None:
         entry["result"] = f"unreachable: {why}"

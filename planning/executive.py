@@ -85,11 +85,14 @@ class PullConfig:
         """m past the point that ``approach_and_seal`` presses at most."""
         return PAPER.press_depth + self.search_depth
 
-    def lengths_to_check(self, pull_m: float) -> tuple:
-        """Of ``check_lengths``, those the arm alone must follow for a pull of ``pull_m``, one step past it: the
-        informed opening drives the base. A 0.3 m check for its 0.12 m first pull admitted only bases 1.1 m
-        off a low fridge door, where the press could not reach the door."""
-        return tuple(length for length in self.check_lengths if length < pull_m + 0.05)
+    def pull_checks(self, pull_m: float) -> list[tuple]:
+        """The pulls (lengths along them) a base must let the arm alone follow, in order of preference: all of
+        ``check_lengths`` first, which leaves the informed opening room (microwave seed 0's door, from a base
+        that followed only its first pull, tore the cup at 64 % open instead of 88 %); then the pull of
+        ``pull_m`` the arm makes alone, one step past it, since the informed opening drives the base (a low
+        fridge door was pressed from no base that followed 30 cm)."""
+        first = tuple(length for length in self.check_lengths if length < pull_m + 0.05)
+        return [self.check_lengths] + ([first] if first != self.check_lengths else [])
 
 
 @dc.dataclass
@@ -252,12 +255,13 @@ class Executive:
             self._step()
 
     # --- approach -------------------------------------------------------------------------
-    def place_and_reach(self, point: np.ndarray, approach: np.ndarray, path_check: np.ndarray,
+    def place_and_reach(self, point: np.ndarray, approach: np.ndarray, path_checks: list[list[np.ndarray]],
                         centre: np.ndarray | None = None) -> np.ndarray | None:
         """A robot q with the cup ``approach_offset`` off ``point`` along ``approach`` (the face's outward
-        normal; the cup axis is its inverse), standing in front of it, from a base pose from which the
-        intended pull (``path_check`` points) is reachable too; None if no pose works. ``centre``: the
-        scanned object's centre, for faces that look up or down."""
+        normal; the cup axis is its inverse), standing in front of it, from a base pose from which the arm
+        reaches the deepest press and follows the intended pull: the first of ``path_checks`` (point lists, in
+        order of preference) that some pose lets it follow; None if no pose works. ``centre``: the scanned
+        object's centre, for faces that look up or down."""
         c = self.config
         self.scene.sync(self.believed_parts, self.q())
         d = np.asarray(approach, float)
@@ -265,37 +269,42 @@ class Executive:
         side = np.array([-dh[1], dh[0], 0.0])
         pre = point + c.approach_offset * d
         seed = self.q()
-        for dist in c.base_distances:
-            for off in c.base_offsets:
-                base = point + dh * dist + side * off
-                yaw = float(np.arctan2(point[1] - base[1], point[0] - base[0]))
-                q_seed = seed.copy()
-                idx = self.scene.idx
-                q_seed[idx["base_x_joint"]], q_seed[idx["base_y_joint"]] = base[0], base[1]
-                q_seed[idx["base_theta_joint"]] = _unwrap_near(yaw, seed[idx["base_theta_joint"]])
-                for j, v in zip(ARM_JOINTS, READY_ARM):
-                    q_seed[idx[j]] = v
-                box = ((base[0] - 0.1, base[0] + 0.1), (base[1] - 0.1, base[1] + 0.1),
-                       (q_seed[idx["base_theta_joint"]] - 0.6, q_seed[idx["base_theta_joint"]] + 0.6))
-                q_pre = self.scene.solve_ik(pre, -d, q_seed, base_box=box)
-                if q_pre is None or not self.can_press(q_pre, point, d):
-                    continue
-                if self.scene.follow(q_pre, path_check, -d) is not None:
-                    return q_pre
+        idx = self.scene.idx
+
+        def pressing_pose(dist: float, off: float) -> np.ndarray | None:
+            base = point + dh * dist + side * off
+            yaw = float(np.arctan2(point[1] - base[1], point[0] - base[0]))
+            q_seed = seed.copy()
+            q_seed[idx["base_x_joint"]], q_seed[idx["base_y_joint"]] = base[0], base[1]
+            q_seed[idx["base_theta_joint"]] = _unwrap_near(yaw, seed[idx["base_theta_joint"]])
+            for j, v in zip(ARM_JOINTS, READY_ARM):
+                q_seed[idx[j]] = v
+            box = ((base[0] - 0.1, base[0] + 0.1), (base[1] - 0.1, base[1] + 0.1),
+                   (q_seed[idx["base_theta_joint"]] - 0.6, q_seed[idx["base_theta_joint"]] + 0.6))
+            q_pre = self.scene.solve_ik(pre, -d, q_seed, base_box=box)
+            return q_pre if q_pre is not None and self.can_press(q_pre, point, d) else None
+
+        solved: dict[tuple, np.ndarray | None] = {}  # each base pose is solved once, for every check
+        for path_check in path_checks:
+            for key in [(dist, off) for dist in c.base_distances for off in c.base_offsets]:
+                if key not in solved:
+                    solved[key] = pressing_pose(*key)
+                if solved[key] is not None and self.scene.follow(solved[key], path_check, -d) is not None:
+                    return solved[key]
         return None
 
     def can_press(self, q: np.ndarray, point: np.ndarray, approach: np.ndarray) -> bool:
         """Whether the arm, from ``q``'s base and torso, reaches the deepest press of ``approach_and_seal``."""
         return self.scene.reaches_press(q, point, approach, self.config.deepest_press)
 
-    def reach_action(self, point: np.ndarray, approach: np.ndarray, path_check, c0: Scan | None) -> str | None:
+    def reach_action(self, point: np.ndarray, approach: np.ndarray, path_checks: list[list[np.ndarray]], c0: Scan | None) -> str | None:
         """Drive to a base pose for the action, localise against C0 there, and bring the cup to
         its pre-contact pose from where the base truly is; returns why it could not, or None (NO_BASE_POSE: the
         robot has not moved). Where the base ended too far off its plan, the pose is planned again from the
         corrected belief (a short drive, with an error of its own) once."""
         why = NO_BASE_POSE
         for _ in range(2):
-            q_pre = self.place_and_reach(point, approach, path_check, None if c0 is None else c0.points.mean(0))
+            q_pre = self.place_and_reach(point, approach, path_checks, None if c0 is None else c0.points.mean(0))
             if q_pre is None:
                 return why  # the first time nothing moved; the second, the base drove and the arm fell short
             why = self.reach_from(q_pre, point, approach, c0)

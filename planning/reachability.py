@@ -92,7 +92,8 @@ class Reachability:
             return 1, float("nan")
         if not self.scene.reaches_press(q_pre, point, d, c.pull.deepest_press):
             return 4, float("nan")
-        path = self.scene.follow(q_pre, [point + d * length for length in c.pull.lengths_to_check(c.pull_m)], -d)
+        lengths = c.pull.pull_checks(c.pull_m)[-1]  # the least the executive accepts of a base
+        path = self.scene.follow(q_pre, [point + d * length for length in lengths], -d)
         if path is None:
             return 2, float("nan")
         margin = min(self.effort_margin(qp, d) for qp in [q_pre, *path])

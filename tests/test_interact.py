@@ -24,6 +24,7 @@ def test_oracle_interaction_opens_fits_and_restores_a_drawer(tmp_path, capsys, c
     assert (tmp_path / "replay.html").stat().st_size > 10000  # the Meshcat replay, self-contained
 
 
+@pytest.mark.slow  # minutes on 2 cores; .ci/run runs it
 def test_the_informed_opening_follows_a_fridge_door_to_its_limit_and_closes_it_again(tmp_path):
     # The paper's single pull stops at about a third of this door's range: the arm runs out of reach.
     report = interact(ObjectSource(category="refrigerator", seed=0), tmp_path, replay=False, quiet=True, oracle=True)
@@ -61,6 +62,7 @@ def test_a_sliding_door_is_pulled_along_its_face_with_the_cup_against_it(tmp_pat
     assert part["opened_fraction"] > 0.8 and part["errors"]["E_mo_dir"] < 0.05
 
 
+@pytest.mark.slow  # minutes on 2 cores; .ci/run runs it
 def test_a_drawer_behind_a_door_is_tried_only_from_a_scan_with_the_door_open(tmp_path):
     report = interact(ObjectSource(category="storage", seed=10, variant="nested"), tmp_path, replay=False, quiet=True, oracle=True)
     inner = next(p for p in report["parts"] if p.get("behind") == "door_0")

@@ -93,6 +93,7 @@ def test_reconstruct_writes_parts_twin_and_report_and_resumes_a_killed_run(tmp_p
     assert not stale.exists() or stale.read_bytes() != b"cut off"
 
 
+@pytest.mark.slow  # minutes on 2 cores; .ci/run runs it
 def test_an_object_without_a_movable_part_reconstructs_its_body(tmp_path):
     box = trimesh.creation.box((0.5, 0.6, 0.8))
     box.apply_translation((0, 0, 0.4))
