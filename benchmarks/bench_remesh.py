@@ -1,0 +1,77 @@
+"""Re-mesh a `bench full` run's saved clouds and score the meshes, without running the robot again.
+
+The loop's meshes feed nothing the robot decides, so the clouds each network run saved
+(`iter_K/part_N.npz`, `body/body.npz`: merged and completed) are all a meshing change needs:
+minutes instead of a bench's hour. Prints E_recon CD (x1e3) and interior coverage per run
+and their means for every mesher asked, beside the run's own report and the paper's figure.
+Run:
+    .venv/bin/python benchmarks/bench_remesh.py runs/bench_full30 [--mesher undc ball_pivoting]
+"""
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from drake_recon.bench import COMPLETION_TARGETS, PAPER_COMPLETION
+from drake_recon.errors import InputError
+from drake_recon.evaluation import Truth
+from drake_recon.objects.ground_truth import GroundTruth
+from drake_recon.world import Scenario, build_world
+from perception.meshing import DEFAULT_MESHER, MESHERS, mesh_cloud
+from perception.scanning import Scanner
+
+
+def clouds(run: Path, gt: GroundTruth) -> list[tuple[str, np.ndarray, int]]:
+    """(name, completed cloud in the world frame, true part) of the body and every reconstructed part."""
+    names = [p.name for p in gt.parts]
+    body = next(k for k, p in enumerate(gt.parts) if p.joint is None)
+    out = [("body", np.load(run / "body" / "body.npz")["completed"], body)]
+    for part in json.loads((run / "report.json").read_text())["parts"]:
+        saved = sorted(run.glob(f"iter_*/{part['name']}.npz"))[-1]  # the iteration that reconstructed it
+        out.append((part["name"], np.load(saved)["completed"], names.index(part["true_part"])))
+    return out
+
+
+def score(run: Path, meshers: list[str]) -> dict:
+    gt = GroundTruth.load(run / "object" / "object.json")
+    truth = Truth(gt, run / "object", Scanner(build_world(Scenario(object_dir=str(run / "object")))))
+    items = clouds(run, gt)
+    out = {}
+    for mesher in meshers:
+        meshes, errors = [], []
+        for k, (_, completed, part) in enumerate(items):
+            truth.rng = np.random.default_rng(k)  # the same truth draws for every mesher
+            try:
+                meshes.append(mesh_cloud(completed, mesher))
+            except InputError:  # that mesher made nothing of this cloud: it scores as missing
+                continue
+            errors.append(truth.surface_errors(part, None, meshes[-1])["E_recon_cd"])
+        out[mesher] = {"E_recon_cd": float(np.mean(errors)) if errors else float("nan"),
+                       "interior_coverage": truth.interior_coverage(meshes), "parts_meshed": f"{len(meshes)}/{len(items)}"}
+    return out
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("bench", type=Path, help="a `drake-recon bench full --out` folder")
+    ap.add_argument("--mesher", nargs="+", choices=MESHERS, default=[DEFAULT_MESHER])
+    args = ap.parse_args()
+    runs = sorted(args.bench.glob("objects/*_network"))
+    if not runs:
+        sys.exit(f"no network runs under {args.bench}/objects: give a `drake-recon bench full --out` folder")
+    rows = {}
+    for i, run in enumerate(runs):
+        print(f"[remesh] {i + 1}/{len(runs)} {run.name}", file=sys.stderr, flush=True)
+        report = json.loads((run / "report.json").read_text())
+        rows[run.name] = {"bench": {k: report[k] for k in ("E_recon_cd", "interior_coverage")}, **score(run, args.mesher)}
+    print(f"{'run':<24}" + "".join(f"{m + ' E_recon / coverage':>34}" for m in ["bench"] + args.mesher))
+    for name, r in rows.items():
+        print(f"{name:<24}" + "".join(f"{r[m]['E_recon_cd']:>25.3f} / {r[m]['interior_coverage']:.3f}" for m in ["bench"] + args.mesher))
+    print(f"{'mean':<24}" + "".join(f"{np.mean([r[m]['E_recon_cd'] for r in rows.values()]):>25.3f} / "
+                                    f"{np.mean([r[m]['interior_coverage'] for r in rows.values()]):.3f}" for m in ["bench"] + args.mesher))
+    print(f"paper: E_recon CD {PAPER_COMPLETION['E_recon_cd']} (x1e3); targets E_recon <= {COMPLETION_TARGETS['E_recon_cd']}, "
+          "interior coverage >= 0.9")
+    print(f"reproduce: .venv/bin/python benchmarks/bench_remesh.py {args.bench} --mesher {' '.join(args.mesher)}", file=sys.stderr)
