@@ -17,28 +17,25 @@ import numpy as np
 
 from drake_recon.bench import COMPLETION_TARGETS, PAPER_COMPLETION
 from drake_recon.errors import InputError
-from drake_recon.evaluation import Truth
 from drake_recon.objects.ground_truth import GroundTruth
-from drake_recon.world import Scenario, build_world
+from drake_recon.reconstruct_job import run_truth
 from perception.meshing import DEFAULT_MESHER, MESHERS, mesh_cloud
-from perception.scanning import Scanner
 
 
-def clouds(run: Path, gt: GroundTruth) -> list[tuple[str, np.ndarray, int]]:
+def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, np.ndarray, int]]:
     """(name, completed cloud in the world frame, true part) of the body and every reconstructed part."""
     names = [p.name for p in gt.parts]
     body = next(k for k, p in enumerate(gt.parts) if p.joint is None)
     out = [("body", np.load(run / "body" / "body.npz")["completed"], body)]
-    for part in json.loads((run / "report.json").read_text())["parts"]:
+    for part in report["parts"]:
         saved = sorted(run.glob(f"iter_*/{part['name']}.npz"))[-1]  # the iteration that reconstructed it
         out.append((part["name"], np.load(saved)["completed"], names.index(part["true_part"])))
     return out
 
 
-def score(run: Path, meshers: list[str]) -> dict:
-    gt = GroundTruth.load(run / "object" / "object.json")
-    truth = Truth(gt, run / "object", Scanner(build_world(Scenario(object_dir=str(run / "object")))))
-    items = clouds(run, gt)
+def score(run: Path, report: dict, meshers: list[str]) -> dict:
+    truth = run_truth(run)
+    items = clouds(run, truth.gt, report)
     out = {}
     for mesher in meshers:
         meshes, errors = [], []
@@ -66,7 +63,7 @@ if __name__ == "__main__":
     for i, run in enumerate(runs):
         print(f"[remesh] {i + 1}/{len(runs)} {run.name}", file=sys.stderr, flush=True)
         report = json.loads((run / "report.json").read_text())
-        rows[run.name] = {"bench": {k: report[k] for k in ("E_recon_cd", "interior_coverage")}, **score(run, args.mesher)}
+        rows[run.name] = {"bench": {k: report[k] for k in ("E_recon_cd", "interior_coverage")}, **score(run, report, args.mesher)}
     print(f"{'run':<24}" + "".join(f"{m + ' E_recon / coverage':>34}" for m in ["bench"] + args.mesher))
     for name, r in rows.items():
         print(f"{name:<24}" + "".join(f"{r[m]['E_recon_cd']:>25.3f} / {r[m]['interior_coverage']:.3f}" for m in ["bench"] + args.mesher))

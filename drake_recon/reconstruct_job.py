@@ -138,12 +138,17 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
     return report
 
 
+def run_truth(run: Path) -> Truth:
+    """The ground truth of a finished run's object, for figures measured after the run."""
+    gt = GroundTruth.load(run / "object" / "object.json")
+    return Truth(gt, run / "object", Scanner(build_world(Scenario(object_dir=str(run / "object")))))
+
+
 def exterior_only(run: Path) -> dict:
     """The baseline without interaction, from a run's own C0: the whole scan completed as one body
     (M = 0) and meshed; what a scan alone recovers of the interior."""
     c0 = Scan.load(run / "c0" / "scan.npz")
-    gt = GroundTruth.load(run / "object" / "object.json")
-    truth = Truth(gt, run / "object", Scanner(build_world(Scenario(object_dir=str(run / "object")))))
+    truth = run_truth(run)
     T_NS = scan_frame(c0.points)
     Ti = np.linalg.inv(T_NS)
     completed_n, how = complete_part(CompletionNet.load(ModelFiles().completion), c0.points @ T_NS[:3, :3].T + T_NS[:3, 3],
