@@ -831,8 +831,7 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     for dist in (max_distance, max_distance / 3, max_distance / 6, max_distance / 12):  # stopped at a third, side views came out a degree off
         for _ in range(ICP_ITERATIONS):
             p = _turned(src - centre, x)
-            # On every core: these queries were 3/4 of the demo's localisation time (87 s of 318); the result is the same.
-            d, j = tree.query(p + centre, distance_upper_bound=dist, workers=-1)
+            d, j = tree.query(p + centre, distance_upper_bound=dist)
             ok = np.isfinite(d)
             if use_normals:
                 ok[ok] = np.einsum("ij,ij->i", _turned(src_n[ok], np.array([0.0, 0.0, x[2]])), facing[j[ok]]) > np.cos(np.deg2rad(NORMAL_AGREE_DEG))
