@@ -120,8 +120,8 @@ class Perception:
         self._fix("segmentation_motion", motion)
         return self._out("start_labels"), self._out("end_labels")
 
-    def complete(self, partial_n: np.ndarray, motion: np.ndarray, **_) -> tuple[np.ndarray, str]:
-        self._fix("completion_partial_cloud", point_cloud(partial_n, np.zeros_like(partial_n)))
+    def complete(self, partial_n: np.ndarray, motion: np.ndarray, normals: np.ndarray | None = None, **_) -> tuple[np.ndarray, str]:
+        self._fix("completion_partial_cloud", point_cloud(partial_n, np.zeros_like(partial_n) if normals is None else normals))
         self._fix("completion_motion", motion)
         return self._out("completed"), self._out("how")
 
@@ -138,7 +138,7 @@ class OraclePerception:
     def segment(self, start_n, start_normals, end_n, end_normals, motion, start_labels, end_labels):
         return start_labels, end_labels
 
-    def complete(self, partial_n, motion, true_part: int, to_norm) -> tuple[np.ndarray, str]:
+    def complete(self, partial_n, motion, true_part: int, to_norm, **_) -> tuple[np.ndarray, str]:
         return to_norm(self.truth.surfaces[true_part]), "ORACLE: the part's true surface"
 
 
@@ -304,7 +304,8 @@ class Loop:
         if part >= 0:  # evaluation: the amount C1 truly stood open, rad or m as the joint
             record["range_error"] = abs(fit.range - (c1.joint_positions[opened] - self.gt.parts[part].joint.lower))
         merged = part_cloud(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
-        completed_n, how = self.perception.complete(self.to_norm(merged.points), M, true_part=part, to_norm=self.to_norm)
+        completed_n, how = self.perception.complete(self.to_norm(merged.points), M, normals=merged.normals, true_part=part,
+                                                    to_norm=self.to_norm)
         completed = self.to_world(completed_n)
         self.clock("completion", t0)
         t0 = time.perf_counter()

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import nn
 
 from perception.backbone import BackboneConfig, PointBackbone, fps_indices, gather, mlp
@@ -28,6 +29,12 @@ MIN_POINTS = 64  # fewer points give the network nothing to complete
 FLAT = 2e-3  # smallest/largest principal spread below this: a plane (real panels, seen with depth noise, stay above)
 THIN = 1e-2  # second/largest below this: a line
 SLAB = 0.01  # normalised units; the thickness given to a flat cloud
+# A moving part's network point lying this many of the completion's own spacings behind the nearest scanned point
+# of each of two opposite faces (within MATERIAL_REACH spacings) is inside the part's material: the network fills a
+# door's 2-3 cm between its scanned outer and inner faces (bench_full30's clouds), and UNDC then keeps one face or the
+# other. On those clouds 0.75 beat 0.5, 1.0 and 1.5 (README, Completion and meshing); the body gained nothing.
+MATERIAL_DEPTH, MATERIAL_REACH = 0.75, 4.0
+OPPOSITE = -0.5  # cosine below which two scanned normals face opposite ways (two faces of one panel)
 
 
 @dc.dataclass(frozen=True)
@@ -171,10 +178,12 @@ class CompletionNet(nn.Module):
         return net.eval()
 
 
-def complete_part(net: CompletionNet, partial: np.ndarray, motion: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, str]:
+def complete_part(net: CompletionNet, partial: np.ndarray, motion: np.ndarray, rng: np.random.Generator,
+                  normals: np.ndarray | None = None) -> tuple[np.ndarray, str]:
     """Complete one part's cloud (object's normalised frame) and say how; degenerate clouds get a
     fallback instead of the network: too few points are kept as measured, a line too, a plane
-    becomes a thin slab."""
+    becomes a thin slab. A moving part's cloud with its scan ``normals`` (facing out of the surface)
+    loses the network's points that lie inside its material (``inside_material``)."""
     partial = np.asarray(partial, float)
     if len(partial) < MIN_POINTS:
         return partial, f"kept as measured: {len(partial)} points are too few to complete (at least {MIN_POINTS})"
@@ -187,4 +196,25 @@ def complete_part(net: CompletionNet, partial: np.ndarray, motion: np.ndarray, r
         return np.concatenate([partial, partial + offsets]), f"a {SLAB} thick slab: the points lie on a plane"
     frame = PartFrame.of(partial)
     x = frame.to(partial[farthest_point_indices(partial, net.config.n_input, rng)])
-    return frame.back(net.complete(x, frame.motion(np.asarray(motion, np.float32)))), "completed by the network"
+    completed = frame.back(net.complete(x, frame.motion(np.asarray(motion, np.float32))))
+    if normals is None or not np.any(motion):
+        return completed, "completed by the network"
+    inside = inside_material(partial, np.asarray(normals, float), completed)
+    return completed[~inside], f"completed by the network; {inside.sum()} points between two opposite scanned faces left out"
+
+
+def inside_material(partial: np.ndarray, normals: np.ndarray, completed: np.ndarray) -> np.ndarray:
+    """Which ``completed`` points lie behind both of two opposite faces of the scanned ``partial`` (normals
+    facing out of the surface): behind the nearest scanned point whose normal faces as the nearest one's does,
+    and behind the nearest whose normal faces the other way, each by MATERIAL_DEPTH spacings."""
+    h = float(np.median(cKDTree(completed).query(completed, k=2)[0][:, 1]))
+    inside = np.zeros(len(completed), bool)
+    for i, near in enumerate(cKDTree(partial).query_ball_point(completed, MATERIAL_REACH * h)):
+        if len(near) < 2:
+            continue
+        near = np.asarray(near)
+        d = np.linalg.norm(partial[near] - completed[i], axis=1)
+        side = normals[near] @ normals[near[np.argmin(d)]]
+        faces = [near[group][np.argmin(d[group])] for group in (side > -OPPOSITE, side < OPPOSITE) if group.any()]
+        inside[i] = len(faces) == 2 and all((completed[i] - partial[j]) @ normals[j] < -MATERIAL_DEPTH * h for j in faces)
+    return inside

@@ -67,9 +67,10 @@ class SegmentationSystem(LeafSystem):
 
 
 class CompletionSystem(LeafSystem):
-    """A part's partial cloud (normalised frame) and its motion vector M (zeros for the static
-    body) in; the completed cloud (N, 3) and how it was made (the network, or the fallback
-    for a degenerate cloud) out. Seeded, so the same input gives the same cloud."""
+    """A part's partial cloud (normalised frame; its scan normals, when set, let a moving part's completion
+    leave out what lies inside its material) and its motion vector M (zeros for the static body) in; the
+    completed cloud (N, 3) and how it was made (the network, or the fallback for a degenerate cloud) out.
+    Seeded, so the same input gives the same cloud."""
 
     def __init__(self, net: CompletionNet, seed: int = 0):
         super().__init__()
@@ -85,9 +86,10 @@ class CompletionSystem(LeafSystem):
                                        lambda c, out: out.set_value(prediction.Eval(c)[1]), {prediction.ticket()})
 
     def _predict(self, context, value) -> None:
-        partial = self.partial.Eval(context).xyzs().T
+        cloud = self.partial.Eval(context)
+        normals = cloud.normals().T if cloud.has_normals() and np.any(cloud.normals()) else None
         motion = np.asarray(self.motion.Eval(context))
-        value.set_value(complete_part(self.net, partial, motion, np.random.default_rng(self.seed)))
+        value.set_value(complete_part(self.net, cloud.xyzs().T, motion, np.random.default_rng(self.seed), normals))
 
 
 def perception_diagram(interaction: InteractionNet, segmentation: SegmentationNet, completion: CompletionNet) -> Diagram:

@@ -8,7 +8,7 @@ from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer, emd
 from perception.completion_data import CompletionDataConfig, moving_partial, object_surfaces, static_partial
-from perception.completion_net import CompletionNet, PartFrame, complete_part
+from perception.completion_net import CompletionNet, PartFrame, complete_part, inside_material
 from perception.meshing import MESHERS, mesh_cloud, surface_samples
 from perception.segmentation_data import SegmentationDataConfig, object_pairs
 from perception.train_completion import CompletionSample, CompletionTrainConfig, loss_of, train
@@ -64,6 +64,28 @@ def test_training_steps_reduce_the_loss_on_one_part(storage):
     assert stages[-1] < 0.8 * first
     out = complete_part(net, partial, sample.motion, rng)
     assert out[0].shape == (4096, 3) and out[1] == "completed by the network"
+    carved, how = complete_part(net, partial, sample.motion, np.random.default_rng(0), np.tile([0.0, 0.0, 1.0], (len(partial), 1)))
+    assert len(carved) == 4096 and "; 0 points between two opposite scanned faces left out" in how  # normals one way: one face
+    body = complete_part(net, partial, np.zeros(7), np.random.default_rng(0), np.tile([0.0, 0.0, 1.0], (len(partial), 1)))
+    assert body[1] == "completed by the network"  # the static body keeps the network's cloud whole
+
+
+def test_what_lies_between_a_panels_two_scanned_faces_is_inside_it_and_what_lies_behind_one_face_is_not():
+    rng = np.random.default_rng(0)
+    xy = rng.random((4000, 2))
+    # A 3 cm panel scanned on both faces (normals out of it), and a second region scanned on its top face alone.
+    top, bottom = np.column_stack([xy, np.full(4000, 0.03)]), np.column_stack([xy, np.zeros(4000)])
+    alone = np.column_stack([xy + [1.5, 0.0], np.full(4000, 0.03)])
+    partial = np.vstack([top, bottom, alone])
+    normals = np.vstack([np.tile([0, 0, 1.0], (4000, 1)), np.tile([0, 0, -1.0], (4000, 1)), np.tile([0, 0, 1.0], (4000, 1))])
+    grid = rng.random((3000, 2))
+    faces = np.vstack([np.column_stack([grid, np.full(3000, 0.03)]), np.column_stack([grid, np.zeros(3000)])])
+    middle = np.column_stack([grid[:1000], np.full(1000, 0.015)])
+    under_alone = np.column_stack([grid[:1000] + [1.5, 0.0], np.full(1000, 0.0)])
+    inside = inside_material(partial, normals, np.vstack([faces, middle, under_alone]))
+    assert not inside[:6000].any()  # the network's points on the scanned faces stay
+    assert inside[6000:7000].mean() > 0.95  # those in the panel's middle go
+    assert not inside[7000:].any()  # behind a face seen alone lies what no scan saw: it stays
 
 
 def test_a_continued_training_keeps_the_earlier_log_and_names_its_start(storage, tmp_path):
