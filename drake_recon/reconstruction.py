@@ -304,6 +304,7 @@ class Loop:
         if part >= 0:  # evaluation: the amount C1 truly stood open, rad or m as the joint
             record["range_error"] = abs(fit.range - (c1.joint_positions[opened] - self.gt.parts[part].joint.lower))
         merged = part_cloud(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
+        # The normalised frame only scales and shifts the world's, so the scan normals carry over as they are.
         completed_n, how = self.perception.complete(self.to_norm(merged.points), M, normals=merged.normals, true_part=part,
                                                     to_norm=self.to_norm)
         completed = self.to_world(completed_n)

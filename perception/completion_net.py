@@ -32,9 +32,9 @@ SLAB = 0.01  # normalised units; the thickness given to a flat cloud
 # A moving part's network point lying this many of the completion's own spacings behind the nearest scanned point
 # of each of two opposite faces (within MATERIAL_REACH spacings) is inside the part's material: the network fills a
 # door's 2-3 cm between its scanned outer and inner faces (bench_full30's clouds), and UNDC then keeps one face or the
-# other. On those clouds 0.75 beat 0.5, 1.0 and 1.5 (README, Completion and meshing); the body gained nothing.
+# other. On those clouds 0.75 beat 0.5, 1.0 and 1.5 (README, Measured figures, stop 31); the body gained nothing.
 MATERIAL_DEPTH, MATERIAL_REACH = 0.75, 4.0
-OPPOSITE = -0.5  # cosine below which two scanned normals face opposite ways (two faces of one panel)
+FACING = 0.5  # cosine above which two scanned normals face the same way; below its negative, opposite ways (a panel's two faces)
 
 
 @dc.dataclass(frozen=True)
@@ -215,6 +215,6 @@ def inside_material(partial: np.ndarray, normals: np.ndarray, completed: np.ndar
         near = np.asarray(near)
         d = np.linalg.norm(partial[near] - completed[i], axis=1)
         side = normals[near] @ normals[near[np.argmin(d)]]
-        faces = [near[group][np.argmin(d[group])] for group in (side > -OPPOSITE, side < OPPOSITE) if group.any()]
+        faces = [near[group][np.argmin(d[group])] for group in (side > FACING, side < -FACING) if group.any()]
         inside[i] = len(faces) == 2 and all((completed[i] - partial[j]) @ normals[j] < -MATERIAL_DEPTH * h for j in faces)
     return inside
