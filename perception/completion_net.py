@@ -21,7 +21,7 @@ from scipy.spatial import cKDTree
 from torch import nn
 
 from perception.backbone import BackboneConfig, PointBackbone, fps_indices, gather, mlp
-from perception.sampling import farthest_point_indices
+from perception.sampling import farthest_point_indices, spacing
 from perception.weights import backbone_config, load_weights, save_weights
 
 MOTION_DIM = 7
@@ -207,7 +207,7 @@ def inside_material(partial: np.ndarray, normals: np.ndarray, completed: np.ndar
     """Which ``completed`` points lie behind both of two opposite faces of the scanned ``partial`` (normals
     facing out of the surface): behind the nearest scanned point whose normal faces as the nearest one's does,
     and behind the nearest whose normal faces the other way, each by MATERIAL_DEPTH spacings."""
-    h = float(np.median(cKDTree(completed).query(completed, k=2)[0][:, 1]))
+    h = spacing(completed)
     inside = np.zeros(len(completed), bool)
     for i, near in enumerate(cKDTree(partial).query_ball_point(completed, MATERIAL_REACH * h)):
         if len(near) < 2:

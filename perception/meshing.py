@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import trimesh
-from scipy.spatial import cKDTree
 
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from perception.meshing_net import UNDCNet
+from perception.sampling import spacing
 
 MESHERS = ("undc", "poisson", "ball_pivoting", "alpha_shape")
 UNDC_WEIGHTS = MODELS_DIR / "meshing.pt"
@@ -25,11 +25,6 @@ DEFAULT_MESHER = "undc"
 NORMAL_KNN = 20
 POISSON_DEPTH = 8  # a 256^3 octree over the part: finer than the completion's point spacing
 POISSON_TRIM = 0.05  # share of lowest-density vertices removed (Poisson closes open parts with a balloon)
-
-
-def _spacing(points: np.ndarray) -> float:
-    d, _ = cKDTree(points).query(points, k=2)
-    return float(np.median(d[:, 1]))
 
 
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
@@ -52,7 +47,7 @@ def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: P
             raise InputError(f"undc found no surface in {len(points)} points")
         return out
     pcd = _cloud(points)
-    h = _spacing(points)
+    h = spacing(points)
     if mesher == "poisson":
         mesh, density = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=POISSON_DEPTH)
         density = np.asarray(density)

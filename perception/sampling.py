@@ -1,9 +1,10 @@
-"""Farthest-point sampling to a fixed count."""
+"""Farthest-point sampling to a fixed count, and a cloud's point spacing."""
 
 from __future__ import annotations
 
 import fpsample
 import numpy as np
+from scipy.spatial import cKDTree
 
 
 def farthest_point_indices(points: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -19,3 +20,9 @@ def farthest_point_indices(points: np.ndarray, n: int, rng: np.random.Generator)
         return np.concatenate([np.arange(m), extra])
     start = int(rng.integers(m))
     return np.asarray(fpsample.bucket_fps_kdline_sampling(points.astype(np.float32), n, h=7, start_idx=start), dtype=np.int64)
+
+
+def spacing(points: np.ndarray) -> float:
+    """The cloud's median distance from a point to its nearest other point."""
+    d, _ = cKDTree(points).query(points, k=2)
+    return float(np.median(d[:, 1]))
