@@ -38,6 +38,9 @@ WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
 GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
 MAX_SHIFT, MAX_YAW_DEG = 0.3, 5.0  # m, deg: far beyond the odometry's 3 cm and 1 degree (several sigma, about the world origin)
 ICP_ITERATIONS = 30  # at most, Gauss-Newton steps per correspondence distance (each stops once a step is under 1e-4)
+# Every COARSE_STRIDE-th source point is used while the correspondence distance exceeds COARSE_UNTIL (m): a
+# neighbour query's cost grows with its bound, and the coarse stages only bring the cloud within the fine ones' reach.
+COARSE_STRIDE, COARSE_UNTIL = 3, 0.015
 # m: a voxel's residual against the odometry prior of a localisation. Far above the sensor's 3 mm because a
 # view's points are far from independent: at 3 mm a flat cabinet front slid the base 7-17 cm along itself.
 PRIOR_RESIDUAL_SIGMA = 0.03
@@ -294,8 +297,9 @@ class Executive:
         return None
 
     def can_press(self, q: np.ndarray, point: np.ndarray, approach: np.ndarray) -> bool:
-        """Whether the arm, from ``q``'s base and torso, reaches the deepest press of ``approach_and_seal``."""
-        return self.scene.reaches_press(q, point, approach, self.config.deepest_press)
+        """Whether the arm, from ``q``'s base and torso, reaches the deepest press of ``approach_and_seal``, with
+        room for the gripper at the face."""
+        return self.scene.reaches_press(q, point, approach, self.config.deepest_press) and self.scene.clears_contact(q, point, approach)
 
     def reach_action(self, point: np.ndarray, approach: np.ndarray, path_checks: list[list[np.ndarray]], c0: Scan | None) -> str | None:
         """Drive to a base pose for the action, localise against C0 there, and bring the cup to
@@ -829,18 +833,20 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     x = np.zeros(3)
     prior = np.zeros((3, 3)) if prior_sigma is None else _prior_information(prior_sigma, centre[:2] - pivot[:2]) * PRIOR_RESIDUAL_SIGMA**2
     for dist in (max_distance, max_distance / 3, max_distance / 6, max_distance / 12):  # stopped at a third, side views came out a degree off
+        stride = COARSE_STRIDE if dist > COARSE_UNTIL else 1
+        used, used_n = src[::stride], src_n[::stride]
         for _ in range(ICP_ITERATIONS):
-            p = _turned(src - centre, x)
+            p = _turned(used - centre, x)
             d, j = tree.query(p + centre, distance_upper_bound=dist)
             ok = np.isfinite(d)
             if use_normals:
-                ok[ok] = np.einsum("ij,ij->i", _turned(src_n[ok], np.array([0.0, 0.0, x[2]])), facing[j[ok]]) > np.cos(np.deg2rad(NORMAL_AGREE_DEG))
+                ok[ok] = np.einsum("ij,ij->i", _turned(used_n[ok], np.array([0.0, 0.0, x[2]])), facing[j[ok]]) > np.cos(np.deg2rad(NORMAL_AGREE_DEG))
             if ok.sum() < 10:
                 return np.eye(4)
             p, n = p[ok], normals[j[ok]]
             r = np.sum((p + centre - points[j[ok]]) * n, axis=1)
             J = np.column_stack([n[:, 0], n[:, 1], (p[:, 0] - x[0]) * n[:, 1] - (p[:, 1] - x[1]) * n[:, 0]])
-            w = 1.0 / np.maximum(np.abs(r) / (dist / 3), 1.0)
+            w = stride / np.maximum(np.abs(r) / (dist / 3), 1.0)  # each used point stands for ``stride``, against the prior
             H = J.T @ (J * w[:, None])
             step = -np.linalg.solve(H + prior + 1e-9 * np.eye(3), J.T @ (w * r) + prior @ x)
             if hold_weak:

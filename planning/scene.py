@@ -27,6 +27,7 @@ from drake_recon.world import World
 
 ACCEL_SCALE = 1.5  # joint acceleration limit, as a multiple of the velocity limit per second
 SPEED_SCALE = 0.6  # share of the published joint speed limits used in free motion
+CONTACT_STANDOFF, CONTACT_CLEARANCE = 0.01, 0.005  # m: the cup's distance off the face, and the robot's from everything, checked before a pull
 
 
 @dc.dataclass
@@ -156,6 +157,14 @@ class PlanningScene:
         stalled on a straight elbow short of the face (refrigerator seed 5: 1.1 cm short at the deeper press, no seal)."""
         d = np.asarray(approach, float)
         return self.solve_ik(point - depth * d, -d, q, fix_base=True, min_distance=0.0, angle_tol_deg=10.0, q_nominal=q) is not None
+
+    def clears_contact(self, q: np.ndarray, point: np.ndarray, approach: np.ndarray) -> bool:
+        """Whether the arm, from ``q``'s base and torso, holds the cup CONTACT_STANDOFF off ``point`` with the robot
+        CONTACT_CLEARANCE clear of everything. The pre-contact pose's clearance is checked 6 cm out, in front of
+        what overhangs the face: a cup sealed 2 cm under a table top's 5.5 cm overhang pulled its drawer out, and
+        pushing it back the gripper caught the top's edge with the drawer 5.6 cm open (table seed 2, oracle)."""
+        d = np.asarray(approach, float)
+        return self.solve_ik(point + CONTACT_STANDOFF * d, -d, q, fix_base=True, min_distance=CONTACT_CLEARANCE, q_nominal=q) is not None
 
     def follow(self, q_start: np.ndarray, points, cup_axis: np.ndarray, max_step: float = 0.6, margin: float = 0.08) -> list | None:
         """The robot q's along ``points`` from ``q_start`` with the base fixed (warm-started IK, each

@@ -8,6 +8,7 @@ from pydrake.systems.analysis import Simulator
 
 from drake_recon.robot import ARM_JOINTS, FETCH_SDF, RobotConfig
 from drake_recon.world import Scenario, build_world
+from planning import executive
 from planning.control import RobotCommand
 from perception.scanning import Scan, Scanner, View, view_error_mm
 from drake_recon.interact_job import Action, execute
@@ -135,6 +136,18 @@ def test_registration_recovers_a_planar_pose_error(scanner_of):
     T = register(moved, scan.points)
     back = T @ truth
     assert np.linalg.norm(back[:2, 3]) < 0.004 and abs(np.arctan2(back[1, 0], back[0, 0])) < np.deg2rad(0.3)
+
+
+def test_thinned_coarse_stages_end_where_full_density_does(scanner_of, monkeypatch):
+    scan, _ = scan_with(scanner_of("refrigerator", 1), {})
+    truth = _planar(np.array([0.03, -0.02, np.deg2rad(1.5)]))
+    moved = scan.points @ truth[:3, :3].T + truth[:3, 3]
+    assert executive.COARSE_STRIDE > 1
+    thinned = register(moved, scan.points)
+    monkeypatch.setattr(executive, "COARSE_STRIDE", 1)
+    full = register(moved, scan.points)
+    apart = thinned @ np.linalg.inv(full)
+    assert np.linalg.norm(apart[:2, 3]) < 0.001 and abs(np.arctan2(apart[1, 0], apart[0, 0])) < np.deg2rad(0.05)
 
 
 def test_localisation_on_a_flat_front_stays_where_odometry_put_it():
