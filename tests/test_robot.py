@@ -129,6 +129,21 @@ def test_a_base_from_which_the_arm_just_reaches_the_pre_contact_pose_cannot_pres
     assert exe.can_press(reach_from(near - 0.1), point, d)
 
 
+def test_the_gripper_needs_room_at_a_face_under_an_overhang(object_dirs, scanner_of):
+    # Table seed 2 (oracle): the cup sealed 1.5 cm under the top's 5.5 cm overhang pulled the drawer out, and
+    # pushing it back the gripper caught the top's edge with the drawer 5.6 cm open. The press reached it.
+    scan, _ = scan_with(scanner_of("table", 2, noise=False), {})
+    front = scan.points[(scan.part_ids == scan.part_names.index("drawer_0")) & (scan.normals[:, 0] > 0.9)]
+    face_x, (bottom, top), d = float(np.median(front[:, 0])), np.percentile(front[:, 2], [1, 99]), np.array([1.0, 0.0, 0.0])
+    world = build_world(Scenario(object_dir=str(object_dirs("table", 2)), robot=RobotConfig(enabled=True)))
+    exe = Executive(world, PlanningScene(world), Scanner(world), np.random.default_rng(0))
+    scene, q = exe.scene, exe.q()
+    q[exe.base] = [scan.points[:, 0].max() + 0.7, 0.3, np.pi]  # 0.7 m in front of the table, facing it
+    high, low = np.array([face_x, 0.3, top - 0.01]), np.array([face_x, 0.3, (bottom + top) / 2])  # 0.684 and 0.630 m up
+    assert scene.reaches_press(q, high, d, 0.01) and scene.reaches_press(q, low, d, 0.01)
+    assert not scene.clears_contact(q, high, d) and scene.clears_contact(q, low, d)
+
+
 def test_registration_recovers_a_planar_pose_error(scanner_of):
     scan, _ = scan_with(scanner_of("refrigerator", 1), {})
     truth = _planar(np.array([0.03, -0.02, np.deg2rad(1.5)]))
