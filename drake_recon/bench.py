@@ -385,7 +385,7 @@ def bench_completion(split: str, per_category: int, work: Path, out: Path) -> tu
     from drake_recon.pictures import completion_picture
 
     samples, completed, rows = completed_test_parts(split, per_category, work)
-    keys = ("E_comp_cd", "E_comp_emd", "cd_floor", "partial_cd")
+    keys = ("E_comp_cd", "E_comp_emd", "cd_floor", "emd_floor", "partial_cd")
     per_cat = _per_category(rows, keys)
     figures = {k: _mean([v[k] for v in per_cat.values()]) for k in keys}  # the paper averages over categories
     figures.update({"infer_s": _median([r["infer_s"] for r in rows]), "n_parts": len(rows), "per_category": per_cat,
@@ -401,7 +401,8 @@ def bench_completion(split: str, per_category: int, work: Path, out: Path) -> tu
                            f"EMD {rows[k]['E_comp_emd']:.2f}")
     rows_md = [(f"{k} (mean over categories)", f"{figures[k]:.3f}", f"{PAPER_COMPLETION[k]:.3f}", f"target <= {COMPLETION_TARGETS[k]}")
                for k in ("E_comp_cd", "E_comp_emd")]
-    rows_md += [("CD floor (two 2,048-point draws of the 8,192 truth samples)", f"{figures['cd_floor']:.3f}", "-", ""),
+    rows_md += [("CD / EMD floor (two 2,048-point draws of the 8,192 truth samples)",
+                 f"{figures['cd_floor']:.3f} / {figures['emd_floor']:.2f}", "-", ""),
                 ("CD of the partial input itself", f"{figures['partial_cd']:.3f}", "-", ""),
                 ("static bodies / moving parts: E_comp CD", f"{figures['static_body']['E_comp_cd']:.3f} / "
                  f"{figures['moving_parts']['E_comp_cd']:.3f}", "-", ""),
@@ -423,6 +424,10 @@ def bench_meshing(split: str, per_category: int, work: Path, out: Path) -> tuple
     samples, completed, _ = completed_test_parts(split, per_category, work)
     rng = np.random.default_rng(0)
     truths = [s.truth[rng.choice(len(s.truth), 2048, replace=False)] for s in samples]  # one draw per part, every mesher
+    # What a perfect mesh would score: a second draw of each true surface against the first.
+    others = [s.truth[rng.choice(len(s.truth), 2048, replace=False)] for s in samples]
+    floors = [{"category": s.category, "cd_floor": chamfer(o, gt) * 1e3, "emd_floor": emd(o, gt) * 1e2} for s, gt, o in zip(samples, truths, others)]
+    floor = {k: _mean([v[k] for v in _per_category(floors, ("cd_floor", "emd_floor")).values()]) for k in ("cd_floor", "emd_floor")}
     # Thin pieces: the handles' surface, to see which mesher keeps them.
     handles = [next(p.handle for p in object_parts(s.category, s.seed) if p.name == s.part) for s in samples]
     by_mesher, per_part = {}, {m: [] for m in MESHERS}
@@ -449,11 +454,12 @@ def bench_meshing(split: str, per_category: int, work: Path, out: Path) -> tuple
              "handle_kept": _mean([r["handle_kept"] for r in ok if "handle_kept" in r]), "per_category": per_cat}
     best = min(by_mesher, key=lambda m: by_mesher[m]["E_recon_cd"] + 1e3 * by_mesher[m]["failed"])
     figures = {"default_mesher": DEFAULT_MESHER, "best_mesher": best, "E_recon_cd": by_mesher[DEFAULT_MESHER]["E_recon_cd"],
-               "E_recon_emd": by_mesher[DEFAULT_MESHER]["E_recon_emd"], "by_mesher": by_mesher,
+               "E_recon_emd": by_mesher[DEFAULT_MESHER]["E_recon_emd"], **floor, "by_mesher": by_mesher,
                "per_category": by_mesher[DEFAULT_MESHER]["per_category"], "n_parts": len(samples),
                "input": "the completion network's clouds of ground-truth-segmented partial clouds"}
     rows = [(f"{k} ({DEFAULT_MESHER}, the default)", f"{figures[k]:.3f}", f"{PAPER_COMPLETION[k]:.3f}", f"target <= {COMPLETION_TARGETS[k]}")
             for k in ("E_recon_cd", "E_recon_emd")]
+    rows.append(("CD / EMD floor (two 2,048-point draws of the truth samples)", f"{floor['cd_floor']:.3f} / {floor['emd_floor']:.2f}", "-", ""))
     rows += [(f"{m}: CD / EMD / s per part / failed / handle kept", f"{v['E_recon_cd']:.3f} / {v['E_recon_emd']:.3f} / "
               f"{v['mesh_s']:.2f} / {v['failed']} / {v['handle_kept']:.2f}", "-", "best" if m == best else "") for m, v in by_mesher.items()]
     rows.append((f"handle kept = share of a handle's true surface within {THIN_REACH} of the mesh", "", "", ""))

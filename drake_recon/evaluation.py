@@ -65,11 +65,12 @@ class Truth:
         return np.asarray(points_world, float) @ self.T_NW[:3, :3].T + self.T_NW[:3, 3]
 
     def surface_errors(self, part: int, completed: np.ndarray | None, mesh: trimesh.Trimesh | None) -> dict:
-        """E_comp and E_recon of one part (world-frame cloud and mesh), with the CD floor."""
+        """E_comp and E_recon of one part (world-frame cloud and mesh), with the CD and EMD floors: what two
+        independent draws of the true surface score against each other, below which neither figure can go."""
         truth = self.norm(self.surfaces[part])
         gt = truth[self.rng.choice(len(truth), EVAL_POINTS, replace=False)]
         other = truth[self.rng.choice(len(truth), EVAL_POINTS, replace=False)]
-        out = {"cd_floor": chamfer(other, gt) * 1e3}
+        out = {"cd_floor": chamfer(other, gt) * 1e3, "emd_floor": emd(other, gt) * 1e2}
         if completed is not None and len(completed) >= EVAL_POINTS:
             pred = self.norm(completed)[farthest_point_indices(completed, EVAL_POINTS, self.rng)]
             out |= {"E_comp_cd": chamfer(pred, gt) * 1e3, "E_comp_emd": emd(pred, gt) * 1e2}

@@ -256,7 +256,8 @@ def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartMod
         "stop_reason": stop,
         "T_a": loop.selection.T_a,
         **{k: _mean([s[k] for s in segs]) for k in ("mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end")},
-        **{k: _mean([r[k] for r in measured if k in r]) for k in ("E_comp_cd", "E_comp_emd", "E_recon_cd", "E_recon_emd", "cd_floor")},
+        **{k: _mean([r[k] for r in measured if k in r])
+           for k in ("E_comp_cd", "E_comp_emd", "E_recon_cd", "E_recon_emd", "cd_floor", "emd_floor")},
         "E_mo_dir": _mean([r["errors"]["E_mo_dir"] for r in parts if "errors" in r]),
         "E_mo_pos": _mean([r["errors"]["E_mo_pos"] for r in parts if "errors" in r and "E_mo_pos" in r["errors"]]),
         # Motion range error (DESIGN.md section 5) of the amount the part stood open in C1: degrees, x1e2 normalised.

@@ -140,6 +140,7 @@ def evaluate(net: CompletionNet, samples: list[CompletionSample], seed: int = 1,
         other = s.truth[rng.choice(len(s.truth), EVAL_POINTS, replace=False)]
         rows.append({"category": s.category, "part": s.part, "static": not s.motion.any(), "E_comp_cd": chamfer(pred, gt) * 1e3,
                      "E_comp_emd": emd(pred, gt) * 1e2 if with_emd else float("nan"), "cd_floor": chamfer(other, gt) * 1e3,
+                     "emd_floor": emd(other, gt) * 1e2 if with_emd else float("nan"),
                      "partial_cd": chamfer(s.partial[farthest_point_indices(s.partial, EVAL_POINTS, rng)], gt) * 1e3,
                      "infer_s": infer})
         clouds.append(completed)

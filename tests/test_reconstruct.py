@@ -56,6 +56,20 @@ def test_a_twin_of_the_true_parts_re_simulates_onto_the_object_and_a_wrong_axis_
     assert wrong["cd_at_0"] == pytest.approx(check["cd_at_0"], rel=0.5) and wrong["cd_at_100"] > 2 * check["cd_at_100"]
 
 
+def test_the_true_surface_scores_its_floors_and_a_moved_one_does_not(object_dirs, scanner_of):
+    obj = object_dirs("storage", 4)
+    truth = Truth(GroundTruth.load(obj / "object.json"), obj, scanner_of("storage", 4, noise=False))
+    door = next(k for k, p in enumerate(truth.gt.parts) if p.kind == "door")
+    mesh = truth.meshes[door]
+    exact = truth.surface_errors(door, trimesh.sample.sample_surface(mesh, 4096, seed=1)[0], mesh)
+    assert 0 < exact["cd_floor"] and 0 < exact["emd_floor"]
+    for k in ("cd", "emd"):  # a perfect reconstruction scores about its floor, not 0
+        assert exact[f"E_comp_{k}"] == pytest.approx(exact[f"{k}_floor"], rel=0.5)
+        assert exact[f"E_recon_{k}"] == pytest.approx(exact[f"{k}_floor"], rel=0.5)
+    moved = truth.surface_errors(door, None, mesh.copy().apply_translation([0.03, 0.0, 0.0]))
+    assert moved["E_recon_cd"] > 3 * moved["cd_floor"] and moved["E_recon_emd"] > 1.5 * moved["emd_floor"]
+
+
 def test_a_missing_weight_file_names_its_train_command(tmp_path):
     config = ReconstructConfig(models=ModelFiles(segmentation=tmp_path / "none.pt"))
     with pytest.raises(InputError, match="drake-recon train segmentation"):
