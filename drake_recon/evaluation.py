@@ -81,14 +81,16 @@ class Truth:
 
     def interior_coverage(self, meshes: list[trimesh.Trimesh]) -> float:
         """Share of the true interior samples within COVERAGE_RADIUS of the reconstructed meshes."""
-        inner = self.norm(np.concatenate([s[f] for s, f in zip(self.surfaces, self.interior)]))
-        if not len(inner):
-            return float("nan")
+        covered = self.interior_covered(meshes)
+        return float(np.mean(np.concatenate(covered))) if any(len(c) for c in covered) else float("nan")
+
+    def interior_covered(self, meshes: list[trimesh.Trimesh]) -> list[np.ndarray]:
+        """Per part, which of its interior samples (``surfaces[k][interior[k]]``) lie within COVERAGE_RADIUS of the meshes."""
         if not meshes:
-            return 0.0
+            return [np.zeros(int(f.sum()), bool) for f in self.interior]
         # Dense enough that the samples' spacing stays well under the radius.
         scale2 = self.gt.scale_norm ** 2
         recon = self.norm(np.concatenate([surface_samples(m, int(np.clip(m.area * scale2 / COVERAGE_SPACING**2, 1000, 500_000)), seed=k)
                                           for k, m in enumerate(meshes)]))
-        d, _ = cKDTree(recon).query(inner, distance_upper_bound=COVERAGE_RADIUS)
-        return float(np.mean(np.isfinite(d)))
+        tree = cKDTree(recon)
+        return [np.isfinite(tree.query(self.norm(s[f]), distance_upper_bound=COVERAGE_RADIUS)[0]) for s, f in zip(self.surfaces, self.interior)]
