@@ -17,6 +17,8 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
+from drake_recon.bench_full import network_runs
+from drake_recon.errors import InputError
 from drake_recon.reconstruct_job import run_truth
 
 SEEN_REACH = 0.025  # normalised units: about the scans' point spacing on a body
@@ -48,9 +50,10 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("bench", type=Path, help="a `drake-recon bench full --out` folder")
     args = ap.parse_args()
-    runs = sorted(args.bench.glob("objects/*_network"))
-    if not runs:
-        sys.exit(f"no network runs under {args.bench}/objects: give a `drake-recon bench full --out` folder")
+    try:
+        runs = network_runs(args.bench)
+    except InputError as e:
+        sys.exit(str(e))
     rows = {}
     for i, run in enumerate(runs):
         print(f"[coverage] {i + 1}/{len(runs)} {run.name}", file=sys.stderr, flush=True)

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from drake_recon.bench import COMPLETION_TARGETS, PAPER_COMPLETION
+from drake_recon.bench_full import network_runs
 from drake_recon.errors import InputError
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.reconstruct_job import run_truth
@@ -56,9 +57,10 @@ if __name__ == "__main__":
     ap.add_argument("bench", type=Path, help="a `drake-recon bench full --out` folder")
     ap.add_argument("--mesher", nargs="+", choices=MESHERS, default=[DEFAULT_MESHER])
     args = ap.parse_args()
-    runs = sorted(args.bench.glob("objects/*_network"))
-    if not runs:
-        sys.exit(f"no network runs under {args.bench}/objects: give a `drake-recon bench full --out` folder")
+    try:
+        runs = network_runs(args.bench)
+    except InputError as e:
+        sys.exit(str(e))
     rows = {}
     for i, run in enumerate(runs):
         print(f"[remesh] {i + 1}/{len(runs)} {run.name}", file=sys.stderr, flush=True)

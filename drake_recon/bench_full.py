@@ -58,6 +58,14 @@ def run_one(job: FullJob) -> tuple[FullJob, dict]:
     return job, row
 
 
+def network_runs(out: Path) -> list[Path]:
+    """The folders of a finished bench's network runs, which the offline benchmarks re-score."""
+    runs = sorted(out.glob("objects/*_network"))
+    if not runs:
+        raise InputError(f"no network runs under {out}/objects: give a `drake-recon bench full --out` folder")
+    return runs
+
+
 def _pool(ray: str | None, workers: int):
     if ray is None:
         return multiprocessing.get_context("spawn").Pool(workers)
