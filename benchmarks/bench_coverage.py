@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
+from tqdm import tqdm
 
 from drake_recon.bench_full import network_runs
 from drake_recon.errors import InputError
@@ -54,10 +55,7 @@ if __name__ == "__main__":
         runs = network_runs(args.bench)
     except InputError as e:
         sys.exit(str(e))
-    rows = {}
-    for i, run in enumerate(runs):
-        print(f"[coverage] {i + 1}/{len(runs)} {run.name}", file=sys.stderr, flush=True)
-        rows[run.name] = split(run)
+    rows = {run.name: split(run) for run in tqdm(runs, desc="coverage", unit="run", file=sys.stderr)}
     print(f"{'run':<24}{'coverage':>9}{'body seen':>11}{'covered seen':>14}{'unseen':>8}{'parts':>7}")
     for name, r in rows.items():
         print(f"{name:<24}{r['interior_coverage']:>9.3f}{share(r['n_seen'], r['n_body']):>11}{share(r['covered_seen'], r['n_seen']):>14}"
