@@ -56,7 +56,7 @@ def test_a_twin_of_the_true_parts_re_simulates_onto_the_object_and_a_wrong_axis_
     assert wrong["cd_at_0"] == pytest.approx(check["cd_at_0"], rel=0.5) and wrong["cd_at_100"] > 2 * check["cd_at_100"]
 
 
-def test_the_true_surface_scores_its_floors_and_a_moved_one_does_not(object_dirs, scanner_of):
+def test_the_true_surface_scores_its_floors_and_covers_its_interior(object_dirs, scanner_of):
     obj = object_dirs("storage", 4)
     truth = Truth(GroundTruth.load(obj / "object.json"), obj, scanner_of("storage", 4, noise=False))
     door = next(k for k, p in enumerate(truth.gt.parts) if p.kind == "door")
@@ -68,6 +68,11 @@ def test_the_true_surface_scores_its_floors_and_a_moved_one_does_not(object_dirs
         assert exact[f"E_recon_{k}"] == pytest.approx(exact[f"{k}_floor"], rel=0.5)
     moved = truth.surface_errors(door, None, mesh.copy().apply_translation([0.03, 0.0, 0.0]))
     assert moved["E_recon_cd"] > 3 * moved["cd_floor"] and moved["E_recon_emd"] > 1.5 * moved["emd_floor"]
+    # Interior coverage, part by part: the true meshes cover every interior sample, the body's alone not the parts'.
+    assert truth.interior_coverage(truth.meshes) == 1.0 and truth.interior_coverage([]) == 0.0
+    body = next(k for k, p in enumerate(truth.gt.parts) if p.joint is None)
+    body_only = truth.interior_covered([truth.meshes[body]])
+    assert body_only[body].all() and all(c.mean() < 0.5 for k, c in enumerate(body_only) if k != body)
 
 
 def test_a_missing_weight_file_names_its_train_command(tmp_path):
