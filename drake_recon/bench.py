@@ -426,7 +426,8 @@ def bench_meshing(split: str, per_category: int, work: Path, out: Path) -> tuple
     truths = [s.truth[rng.choice(len(s.truth), 2048, replace=False)] for s in samples]  # one draw per part, every mesher
     # What a perfect mesh would score: a second draw of each true surface against the first.
     others = [s.truth[rng.choice(len(s.truth), 2048, replace=False)] for s in samples]
-    floors = [{"category": s.category, "cd_floor": chamfer(o, gt) * 1e3, "emd_floor": emd(o, gt) * 1e2} for s, gt, o in zip(samples, truths, others)]
+    floors = [{"category": s.category, "cd_floor": chamfer(o, gt) * 1e3, "emd_floor": emd(o, gt) * 1e2}
+              for s, gt, o in zip(samples, truths, others)]
     floor = {k: _mean([v[k] for v in _per_category(floors, ("cd_floor", "emd_floor")).values()]) for k in ("cd_floor", "emd_floor")}
     # Thin pieces: the handles' surface, to see which mesher keeps them.
     handles = [next(p.handle for p in object_parts(s.category, s.seed) if p.name == s.part) for s in samples]

@@ -22,7 +22,8 @@ from drake_recon.errors import InputError
 from drake_recon.objects.categories import CATEGORIES, seeds_of
 
 KEYS = ("A_action", "mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end", "E_comp_cd", "E_comp_emd", "E_recon_cd", "E_recon_emd",
-        "cd_floor", "emd_floor", "E_mo_dir", "E_mo_pos", "E_range_deg", "E_range", "interior_coverage", "twin_cd", "registration_mm", "n_parts_true", "n_parts_found")
+        "cd_floor", "emd_floor", "E_mo_dir", "E_mo_pos", "E_range_deg", "E_range", "interior_coverage", "twin_cd", "registration_mm",
+        "n_parts_true", "n_parts_found")
 # Table 1 of the paper (average over its 7 categories) and the targets.
 PAPER = {"A_action": "0.41", "mIoU_start": "0.957", "mIoU_end": "0.963", "A_seg_start": "0.989", "A_seg_end": "0.990",
          "E_comp_cd": "0.254", "E_comp_emd": "1.583", "E_recon_cd": "0.448", "E_recon_emd": "0.999", "E_mo_dir": "2.00",
