@@ -18,7 +18,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from drake_recon.bench_full import network_runs
+from drake_recon.bench_full import network_runs, saved_part
 from drake_recon.errors import InputError
 from drake_recon.reconstruct_job import run_truth
 
@@ -29,7 +29,7 @@ def split(run: Path) -> dict:
     truth = run_truth(run)
     report = json.loads((run / "report.json").read_text())
     meshes = [trimesh.load(run / "body" / "body.obj", force="mesh")]
-    meshes += [trimesh.load(sorted(run.glob(f"iter_*/{p['name']}.obj"))[-1], force="mesh") for p in report["parts"]]
+    meshes += [trimesh.load(saved_part(run, p["name"], ".obj"), force="mesh") for p in report["parts"]]
     covered = truth.interior_covered(meshes)
     body = next(k for k, p in enumerate(truth.gt.parts) if p.joint is None)
     scans = [np.load(f) for f in sorted(run.glob("iter_*/scan.npz"))]

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from drake_recon.bench import COMPLETION_TARGETS, PAPER_COMPLETION
-from drake_recon.bench_full import network_runs
+from drake_recon.bench_full import network_runs, saved_part
 from drake_recon.errors import InputError
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.reconstruct_job import run_truth
@@ -29,8 +29,7 @@ def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, np.ndarr
     body = next(k for k, p in enumerate(gt.parts) if p.joint is None)
     out = [("body", np.load(run / "body" / "body.npz")["completed"], body)]
     for part in report["parts"]:
-        saved = sorted(run.glob(f"iter_*/{part['name']}.npz"))[-1]  # the iteration that reconstructed it
-        out.append((part["name"], np.load(saved)["completed"], names.index(part["true_part"])))
+        out.append((part["name"], np.load(saved_part(run, part["name"], ".npz"))["completed"], names.index(part["true_part"])))
     return out
 
 

@@ -428,7 +428,9 @@ def bench_meshing(split: str, per_category: int, work: Path, out: Path) -> tuple
     others = [s.truth[rng.choice(len(s.truth), 2048, replace=False)] for s in samples]
     floors = [{"category": s.category, "cd_floor": chamfer(o, gt) * 1e3, "emd_floor": emd(o, gt) * 1e2}
               for s, gt, o in zip(samples, truths, others)]
-    floor = {k: _mean([v[k] for v in _per_category(floors, ("cd_floor", "emd_floor")).values()]) for k in ("cd_floor", "emd_floor")}
+    floor_keys = ("cd_floor", "emd_floor")
+    floor_per_cat = _per_category(floors, floor_keys)
+    floor = {k: _mean([v[k] for v in floor_per_cat.values()]) for k in floor_keys}
     # Thin pieces: the handles' surface, to see which mesher keeps them.
     handles = [next(p.handle for p in object_parts(s.category, s.seed) if p.name == s.part) for s in samples]
     by_mesher, per_part = {}, {m: [] for m in MESHERS}

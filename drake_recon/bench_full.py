@@ -67,6 +67,11 @@ def network_runs(out: Path) -> list[Path]:
     return runs
 
 
+def saved_part(run: Path, name: str, suffix: str) -> Path:
+    """The file (``.npz`` clouds or ``.obj`` mesh) of a run's reconstructed part, from the iteration that made it."""
+    return max(run.glob(f"iter_*/{name}{suffix}"), key=lambda f: int(f.parent.name.split("_")[1]))
+
+
 def _pool(ray: str | None, workers: int):
     if ray is None:
         return multiprocessing.get_context("spawn").Pool(workers)
