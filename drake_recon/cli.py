@@ -134,8 +134,8 @@ def cmd_train(args) -> None:
     elif args.kind == "segmentation":
         from perception.train_segmentation import SegTrainConfig, train
 
-        train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", seed=args.seed, **_given(args, "epochs", "batch", "threads", "start_weight")),
-              quiet=args.quiet)
+        train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", seed=args.seed, init=args.init or "",
+                             **_given(args, "epochs", "batch", "threads", "start_weight", "lovasz_weight", "lr")), quiet=args.quiet)
     elif args.kind == "completion":
         from perception.train_completion import CompletionTrainConfig, train
 
@@ -259,10 +259,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch", type=int, help="default 8 (interaction, completion), 4 (segmentation)")
     p.add_argument("--epochs", type=int, help="segmentation and completion (default: their training config's)")
     p.add_argument("--threads", type=int, help="PyTorch threads (default 2, the machine's cores; 1 each to train two networks side by side)")
-    p.add_argument("--init", help="interaction and completion: weights to go on from (interaction: what their net lacks of the "
-                                  "current config starts at zero)")
-    p.add_argument("--lr", type=float, help="interaction and completion: peak learning rate (default 2e-3 and 1e-3; interaction's "
-                                            "phase 2 at half)")
+    p.add_argument("--init", help="weights to go on from (interaction: what their net lacks of the current config starts at zero)")
+    p.add_argument("--lr", type=float, help="peak learning rate (default 2e-3 for interaction and segmentation, 1e-3 for "
+                                            "completion; interaction's phase 2 at half)")
     g = p.add_argument_group("interaction")
     g.add_argument("--epochs-critic", type=int, default=6, help="phase 1: the critic alone")
     g.add_argument("--epochs-joint", type=int, default=8, help="phase 2: all decoders under the critic's guidance")
@@ -275,6 +274,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--variant", choices=("full", "wo_motion", "baseline"), default="full",
                    help="the paper's network or one of its two ablations")
     g.add_argument("--start-weight", type=float, help="the start scan's share of the loss (default 0.6; the release's 0.8)")
+    g.add_argument("--lovasz-weight", type=float, help="Lovász-softmax (a per-pair mIoU surrogate) beside the cross-entropy (default 0)")
     g = p.add_argument_group("completion")
     g.add_argument("--pairs", default="data/segmentation", help="the scan pairs the partial clouds are cut from")
     g = p.add_argument_group("meshing")

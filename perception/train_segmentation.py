@@ -9,7 +9,9 @@ error times five (``MotionNoise``): the robot's own fits exist only for the few 
 the box's vertical line (both scans and M), a residual misregistration of C1 against C0
 (what ICP leaves of the base's localisation error), and 2 mm point jitter. Cross-entropy
 weighed 0.8 on the start scan and 0.2 on the end scan (the authors' release); Adam with
-weight decay 1e-4, cosine decay.
+weight decay 1e-4, cosine decay. ``lovasz_weight`` adds the Lovász-softmax loss (Berman et
+al., CVPR 2018), a surrogate of each pair's mIoU, the figure itself; ``init`` goes on from
+shipped weights (a fine-tune).
 """
 
 from __future__ import annotations
@@ -49,6 +51,8 @@ class SegTrainConfig:
     # The release weighs 0.8 start + 0.2 end; the end scan's three classes are the harder task (validation mIoU
     # 0.896 end against 0.968 start at 0.8), and its labels cut the part and the revealed interior the loop keeps.
     start_weight: float = 0.6
+    lovasz_weight: float = 0.0  # beside the cross-entropy, on both scans with the same start/end shares
+    init: str = ""  # weights to go on from (a fine-tune)
     updated_share: float = 0.5  # pairs whose C0 is the loop's update after another part
     yaw_jitter_deg: float = 15.0
     misregistration: tuple = (0.004, 0.5)  # normalised units and degrees (sigma) of C1 against C0
@@ -105,11 +109,33 @@ def to_batch(pairs: list[ScanPair]) -> dict[str, torch.Tensor]:
             for k in ("xyz0", "normals0", "xyz1", "normals1", "motion", "labels0", "labels1")}
 
 
-def loss_of(net: SegmentationNet, batch: dict, start_weight: float) -> tuple[torch.Tensor, dict[str, float]]:
+def lovasz_softmax(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """The Lovász extension of 1 - IoU, per pair and class, averaged: mIoU is per pair, so a table's dozen revealed
+    points weigh what a door's thousand do, which the pooled cross-entropy does not see. A class absent from the
+    truth costs its highest probability, as the figure counts a predicted absent class. (Hand-written: no kept
+    PyTorch library ships it short of a model zoo.)"""
+    probs = logits.softmax(-1)
+    losses = []
+    for p, y in zip(probs, labels):
+        for c in range(p.shape[-1]):
+            fg = (y == c).float()
+            errors, order = (fg - p[:, c]).abs().sort(descending=True)
+            fg = fg[order]
+            jaccard = 1.0 - (fg.sum() - fg.cumsum(0)) / (fg.sum() + (1.0 - fg).cumsum(0))
+            losses.append(errors @ torch.cat([jaccard[:1], jaccard[1:] - jaccard[:-1]]))
+    return torch.stack(losses).mean()
+
+
+def loss_of(net: SegmentationNet, batch: dict, start_weight: float, lovasz_weight: float = 0.0) -> tuple[torch.Tensor, dict[str, float]]:
     l0, l1 = net(batch["xyz0"], batch["normals0"], batch["xyz1"], batch["normals1"], batch["motion"])
     ce0 = torch.nn.functional.cross_entropy(l0.reshape(-1, l0.shape[-1]), batch["labels0"].reshape(-1))
     ce1 = torch.nn.functional.cross_entropy(l1.reshape(-1, l1.shape[-1]), batch["labels1"].reshape(-1))
-    return start_weight * ce0 + (1 - start_weight) * ce1, {"ce_start": ce0.item(), "ce_end": ce1.item()}
+    parts = {"ce_start": ce0, "ce_end": ce1}
+    if lovasz_weight:
+        parts |= {"lovasz_start": lovasz_softmax(l0, batch["labels0"]), "lovasz_end": lovasz_softmax(l1, batch["labels1"])}
+    start = parts["ce_start"] + lovasz_weight * parts.get("lovasz_start", 0.0)
+    end = parts["ce_end"] + lovasz_weight * parts.get("lovasz_end", 0.0)
+    return start_weight * start + (1 - start_weight) * end, {k: v.item() for k, v in parts.items()}
 
 
 def score_pairs(net: SegmentationNet, pairs: list[ScanPair]) -> list[dict]:
@@ -147,7 +173,10 @@ def train(config: SegTrainConfig, quiet: bool = False) -> dict:
     val = validation_pairs(load_objects(val_files)) if val_files else []
     say = (lambda *_: None) if quiet else (lambda m: print(f"[train] {m}", file=sys.stderr, flush=True))
     say(f"segmentation ({config.variant}): {len(items)} training pairs from {len(objects)} objects, {len(val)} validation pairs")
-    net = SegmentationNet(SegmentationNetConfig(variant=config.variant))
+    net = SegmentationNet.load(Path(config.init)) if config.init else SegmentationNet(SegmentationNetConfig(variant=config.variant))
+    if net.config.variant != config.variant:
+        raise InputError(f"{config.init} holds the {net.config.variant!r} variant, not {config.variant!r}")
+    before = getattr(net, "card", {}).get("facts", {})
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(config.epochs * math.ceil(len(items) / config.batch), 1))
     out = Path(config.out)
@@ -155,24 +184,29 @@ def train(config: SegTrainConfig, quiet: bool = False) -> dict:
     log_path = out.with_suffix(".csv")
     t0 = time.perf_counter()
     history = []
+    columns = ["epoch", "step", "ce_start", "ce_end", "lovasz_start", "lovasz_end", "total", "wall_s"]
+    # A fine-tune's log carries the rows of the weights it went on from, so the file holds the whole curve.
+    earlier_log = Path(config.init).with_suffix(".csv") if config.init else None
+    earlier = list(csv.DictReader(earlier_log.read_text().splitlines())) if earlier_log and earlier_log.is_file() else []
+    epoch0, step, wall0 = (int(earlier[-1]["epoch"]) + 1, int(earlier[-1]["step"]), float(earlier[-1]["wall_s"])) if earlier else (0, 0, 0.0)
     with open(log_path, "w", newline="") as fh:
         log = csv.writer(fh)
-        log.writerow(["epoch", "step", "ce_start", "ce_end", "total", "wall_s"])
-        step = 0
+        log.writerow(columns)
+        log.writerows([row.get(k, "") for k in columns] for row in earlier)
         for epoch in range(config.epochs):
             order = rng.permutation(len(items))
             bar = tqdm(range(0, len(order), config.batch), desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch",
                        file=sys.stderr, disable=quiet)
             for s in bar:
                 pairs = [augment(compose(objects, items[k], rng, config.updated_share), rng, config) for k in order[s:s + config.batch]]
-                loss, parts = loss_of(net, to_batch(pairs), config.start_weight)
+                loss, parts = loss_of(net, to_batch(pairs), config.start_weight, config.lovasz_weight)
                 opt.zero_grad()
                 loss.backward()
                 opt.step()
                 decay.step()
                 step += 1
-                log.writerow([epoch, step, f"{parts['ce_start']:.5f}", f"{parts['ce_end']:.5f}", f"{loss.item():.5f}",
-                              f"{time.perf_counter() - t0:.1f}"])
+                log.writerow([epoch0 + epoch, step, *(f"{parts[k]:.5f}" if k in parts else "" for k in columns[2:6]),
+                              f"{loss.item():.5f}", f"{wall0 + time.perf_counter() - t0:.1f}"])
                 bar.set_postfix({k: f"{v:.4f}" for k, v in parts.items()})
             fh.flush()
             if val:
@@ -194,8 +228,13 @@ def train(config: SegTrainConfig, quiet: bool = False) -> dict:
          "motion": "ground-truth joints placed as the robot's fit places them, with 5x the fit's error "
                    f"({MotionNoise().direction_deg} deg, {MotionNoise().position} units)",
          "command": f"drake-recon train segmentation --variant {config.variant} --data {config.data} "
-                    f"--out {shown(out)} --epochs {config.epochs} --start-weight {config.start_weight:g}",
-         "loss": f"cross-entropy, {config.start_weight} start + {1 - config.start_weight:.1f} end"},
+                    f"--out {shown(out)} --epochs {config.epochs} --start-weight {config.start_weight:g}"
+                    + (f" --lovasz-weight {config.lovasz_weight:g}" if config.lovasz_weight else "")
+                    + (f" --init {shown(Path(config.init))} --lr {config.lr:g}" if config.init else ""),
+         **({"continued_from": f"{shown(Path(config.init))}, trained by `{before.get('command', '?')}` "
+                               f"({before.get('training_time', '?')})"} if config.init else {}),
+         "loss": f"cross-entropy{f' + {config.lovasz_weight:g} Lovász-softmax' if config.lovasz_weight else ''}, "
+                 f"{config.start_weight} start + {1 - config.start_weight:.1f} end"},
         net, config, history, wall, log_path)
     say(f"{publish(net, out, card)} after {wall / 60:.1f} min")
     return card

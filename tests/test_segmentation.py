@@ -16,7 +16,7 @@ from perception.cloud_update import (PANEL_THICKNESS, Cloud, dominant_plane, mas
 from perception.segmentation_data import MOVING, REVEALED, STATIC, SegmentationDataConfig, make_pair, object_pairs
 from perception.segmentation_net import VARIANTS, SegmentationNet, SegmentationNetConfig
 from perception.systems import SegmentationSystem, point_cloud
-from perception.train_segmentation import MODEL_FILES, SegTrainConfig, train
+from perception.train_segmentation import MODEL_FILES, SegTrainConfig, lovasz_softmax, train
 
 
 @pytest.fixture(scope="module")
@@ -66,6 +66,18 @@ def test_metrics_on_hand_made_labels():
     assert mean_iou(np.zeros(4, int), np.zeros(4, int), 3) == 1.0  # absent labels do not count
 
 
+def test_the_lovasz_loss_is_one_minus_the_miou_of_a_certain_prediction():
+    true = torch.tensor([[0, 0, 1, 1, 2, 2]])
+    pred = torch.tensor([[0, 1, 1, 1, 2, 0]])
+    certain = 50.0 * torch.nn.functional.one_hot(pred, 3).float()
+    assert lovasz_softmax(certain, true).item() == pytest.approx(1 - mean_iou(pred[0].numpy(), true[0].numpy(), 3), abs=1e-6)
+    assert lovasz_softmax(50.0 * torch.nn.functional.one_hot(true, 3).float(), true).item() == pytest.approx(0.0, abs=1e-6)
+    # A few points of a class weigh as much as many: one revealed point missed costs a third, like the figure.
+    true = torch.tensor([[0] * 50 + [1] * 49 + [2]])
+    missed = 50.0 * torch.nn.functional.one_hot(torch.tensor([[0] * 50 + [1] * 50]), 3).float()
+    assert lovasz_softmax(missed, true).item() == pytest.approx((1 + 1 / 50) / 3, abs=1e-6)
+
+
 @pytest.mark.parametrize("variant", VARIANTS)
 def test_every_variant_labels_both_scans(pairs_data, variant):
     net = SegmentationNet(SegmentationNetConfig(variant=variant))
@@ -102,6 +114,24 @@ def test_tiny_training_writes_weights_log_and_card(tiny_segmentation):
     assert set(card["metrics"]) == {"mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end"}
     assert 0 <= card["metrics"]["A_seg_start"] <= 1
     assert SegmentationNet.load(out).card["facts"]["data"].startswith("2 pairs of 1 training objects")
+
+
+def test_a_fine_tune_goes_on_from_weights_and_says_so(tiny_segmentation, tmp_path):
+    out, _ = tiny_segmentation
+    data = SegmentationNet.load(out).card["config"]["train"]["data"]
+    tuned = tmp_path / "tuned.pt"
+    card = train(SegTrainConfig(data=data, out=str(tuned), epochs=1, batch=2, threads=1, init=str(out), lovasz_weight=1.0, lr=1e-4),
+                 quiet=True)
+    assert f"--init {out}" in card["facts"]["command"] and "--lovasz-weight 1" in card["facts"]["command"]
+    assert card["facts"]["continued_from"].startswith(str(out))
+    before = out.with_suffix(".csv").read_text().splitlines()
+    rows = tuned.with_suffix(".csv").read_text().splitlines()
+    assert len(rows) == 2 * len(before) - 1  # the earlier curve, then this one's
+    first, last = rows[1].split(","), rows[-1].split(",")
+    assert first[4] == "" and 0 < float(last[4]) < 1 and 0 < float(last[5]) < 1  # both scans' Lovász terms, from this run on
+    assert int(last[0]) == 1 and float(last[-1]) > float(first[-1])
+    with pytest.raises(InputError, match="variant"):
+        train(SegTrainConfig(data=data, out=str(tmp_path / "x.pt"), variant="baseline", epochs=1, init=str(out)), quiet=True)
 
 
 def test_leaf_system_matches_predict(tiny_segmentation, pairs_data):
