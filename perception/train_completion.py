@@ -30,7 +30,7 @@ from perception.completion_net import MOTION_DIM, CompletionNet, CompletionNetCo
 from perception.object_datasets import object_of, split_files
 from perception.sampling import farthest_point_indices
 from perception.segmentation_data import MotionNoise, noisy_axis
-from perception.weights import model_card, publish, shown
+from perception.weights import earlier_log, model_card, publish, shown
 
 EVAL_POINTS = 2048  # samples per part for CD and EMD (DESIGN.md section 5)
 RANGE_ERROR = 0.05  # share of the opened amount the fit gets wrong (bench robot: range error about 5 %)
@@ -163,13 +163,11 @@ def train(config: CompletionTrainConfig, quiet: bool = False) -> dict:
     t0 = time.perf_counter()
     history = []
     decay = None
-    # A continued run's log carries the earlier run's rows, so the file holds the whole curve.
-    earlier_log = Path(config.init).with_suffix(".csv") if config.init else None
-    earlier = list(csv.reader(earlier_log.read_text().splitlines()))[1:] if earlier_log and earlier_log.is_file() else []
-    epoch0, step, wall0 = (int(earlier[-1][0]) + 1, int(earlier[-1][1]), float(earlier[-1][4])) if earlier else (0, 0, 0.0)
+    columns = ["epoch", "step", "cd_l1_stages", "total", "wall_s"]
+    earlier, epoch0, step, wall0 = earlier_log(config.init, columns)
     with open(log_path, "w", newline="") as fh:
         log = csv.writer(fh)
-        log.writerow(["epoch", "step", "cd_l1_stages", "total", "wall_s"])
+        log.writerow(columns)
         log.writerows(earlier)
         for epoch in range(config.epochs):
             # The fit's error drawn afresh every epoch: the same part never comes back the same.

@@ -34,7 +34,7 @@ from drake_recon.metrics import mean_iou, segmentation_accuracy
 from perception.object_datasets import object_of, split_files
 from perception.segmentation_data import END_CLASSES, START_CLASSES, MotionNoise, ScanPair, make_pair
 from perception.segmentation_net import SegmentationNet, SegmentationNetConfig
-from perception.weights import model_card, publish, shown
+from perception.weights import earlier_log, model_card, publish, shown
 
 MODEL_FILES = {"full": "segmentation.pt", "wo_motion": "segmentation_wo_motion.pt", "baseline": "segmentation_baseline.pt"}
 
@@ -185,14 +185,11 @@ def train(config: SegTrainConfig, quiet: bool = False) -> dict:
     t0 = time.perf_counter()
     history = []
     columns = ["epoch", "step", "ce_start", "ce_end", "lovasz_start", "lovasz_end", "total", "wall_s"]
-    # A fine-tune's log carries the rows of the weights it went on from, so the file holds the whole curve.
-    earlier_log = Path(config.init).with_suffix(".csv") if config.init else None
-    earlier = list(csv.DictReader(earlier_log.read_text().splitlines())) if earlier_log and earlier_log.is_file() else []
-    epoch0, step, wall0 = (int(earlier[-1]["epoch"]) + 1, int(earlier[-1]["step"]), float(earlier[-1]["wall_s"])) if earlier else (0, 0, 0.0)
+    earlier, epoch0, step, wall0 = earlier_log(config.init, columns)
     with open(log_path, "w", newline="") as fh:
         log = csv.writer(fh)
         log.writerow(columns)
-        log.writerows([row.get(k, "") for k in columns] for row in earlier)
+        log.writerows(earlier)
         for epoch in range(config.epochs):
             order = rng.permutation(len(items))
             bar = tqdm(range(0, len(order), config.batch), desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch",

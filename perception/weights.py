@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses as dc
 import json
 import platform
@@ -42,6 +43,17 @@ def shown(path: Path) -> str:
         return str(Path(path).resolve().relative_to(MODELS_DIR.parent))
     except ValueError:
         return str(path)
+
+
+def earlier_log(init: str, columns: list[str]) -> tuple[list[list[str]], int, int, float]:
+    """The loss log of the weights a run goes on from, as rows of ``columns`` (blank where that log had none), and the
+    epoch, step and wall time to go on from: a continued run's log holds the whole curve."""
+    log = Path(init).with_suffix(".csv") if init else None
+    rows = list(csv.DictReader(log.read_text().splitlines())) if log and log.is_file() else []
+    if not rows:
+        return [], 0, 0, 0.0
+    return ([[row.get(k) or "" for k in columns] for row in rows], int(rows[-1]["epoch"]) + 1, int(rows[-1]["step"]),
+            float(rows[-1]["wall_s"]))
 
 
 def model_card_markdown(card: dict) -> str:
