@@ -8,8 +8,8 @@ error times five (``MotionNoise``): the robot's own fits exist only for the few 
 `bench robot` runs, too few to train on. Augmentation: a yaw of up to 15 degrees about
 the box's vertical line (both scans and M), a residual misregistration of C1 against C0
 (what ICP leaves of the base's localisation error), and 2 mm point jitter. Cross-entropy
-weighed 0.8 on the start scan and 0.2 on the end scan (the authors' release); Adam with
-weight decay 1e-4, cosine decay. ``lovasz_weight`` adds the Lovász-softmax loss (Berman et
+weighed 0.6 on the start scan and 0.4 on the end scan (the authors' release: 0.8 / 0.2);
+Adam with weight decay 1e-4, cosine decay. ``lovasz_weight`` adds the Lovász-softmax loss (Berman et
 al., CVPR 2018), a surrogate of each pair's mIoU, the figure itself; ``init`` goes on from
 shipped weights (a fine-tune).
 """
