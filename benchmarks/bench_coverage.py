@@ -31,7 +31,7 @@ def split(run: Path) -> dict:
     meshes = [trimesh.load(run / "body" / "body.obj", force="mesh")]
     meshes += [trimesh.load(saved_part(run, p["name"], ".obj"), force="mesh") for p in report["parts"]]
     covered = truth.interior_covered(meshes)
-    body = next(k for k, p in enumerate(truth.gt.parts) if p.joint is None)
+    body = truth.gt.body_index
     scans = [np.load(f) for f in sorted(run.glob("iter_*/scan.npz"))]
     measured = [s["points"][(s["part_ids"] == body) & s["interior"].astype(bool)] for s in scans]
     measured = np.concatenate(measured) if measured else np.zeros((0, 3))

@@ -26,7 +26,7 @@ from perception.meshing import DEFAULT_MESHER, MESHERS, mesh_cloud
 def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, np.ndarray, int]]:
     """(name, completed cloud in the world frame, true part) of the body and every reconstructed part."""
     names = [p.name for p in gt.parts]
-    body = next(k for k, p in enumerate(gt.parts) if p.joint is None)
+    body = gt.body_index
     out = [("body", np.load(run / "body" / "body.npz")["completed"], body)]
     for part in report["parts"]:
         out.append((part["name"], np.load(saved_part(run, part["name"], ".npz"))["completed"], names.index(part["true_part"])))

@@ -328,7 +328,7 @@ class Loop:
 
     def static_body(self, state: LoopState) -> PartModel:
         static = state.static
-        true_body = next(i for i, p in enumerate(self.gt.parts) if p.joint is None)  # evaluation (and the oracle)
+        true_body = self.gt.body_index  # evaluation (and the oracle)
         completed_n, how = self.perception.complete(self.to_norm(static.points), np.zeros(7, np.float32), true_part=true_body,
                                                     to_norm=self.to_norm)
         completed = self.to_world(completed_n)

@@ -70,7 +70,7 @@ def test_the_true_surface_scores_its_floors_and_covers_its_interior(object_dirs,
     assert moved["E_recon_cd"] > 3 * moved["cd_floor"] and moved["E_recon_emd"] > 1.5 * moved["emd_floor"]
     # Interior coverage, part by part: the true meshes cover every interior sample, the body's alone not the parts'.
     assert truth.interior_coverage(truth.meshes) == 1.0 and truth.interior_coverage([]) == 0.0
-    body = next(k for k, p in enumerate(truth.gt.parts) if p.joint is None)
+    body = truth.gt.body_index
     body_only = truth.interior_covered([truth.meshes[body]])
     assert body_only[body].all() and all(c.mean() < 0.5 for k, c in enumerate(body_only) if k != body)
 

@@ -77,6 +77,11 @@ class GroundTruth:
         return [p for p in self.parts if p.joint is not None]
 
     @property
+    def body_index(self) -> int:
+        """Index of the static body (the one part without a joint) in ``parts``."""
+        return next(k for k, p in enumerate(self.parts) if p.joint is None)
+
+    @property
     def T_NW_matrix(self) -> np.ndarray:
         return np.asarray(self.T_NW)
 
