@@ -278,7 +278,7 @@ def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> 
     """The segmentation network and both ablations on the same held-out scan pairs, in one run."""
     from drake_recon.pictures import segmentation_picture
     from perception.segmentation_data import END_CLASSES, MotionNoise, SegmentationDataConfig, build_dataset, make_pair
-    from perception.segmentation_net import SegmentationNet
+    from perception.segmentation_net import VOTE_DRAWS, SegmentationNet
     from perception.train_segmentation import FIGURES, MODEL_FILES, load_objects, pair_index, score_pairs
 
     nets = {v: SegmentationNet.load(MODELS_DIR / f) for v, f in MODEL_FILES.items()}  # fail before the minutes of work
@@ -314,6 +314,12 @@ def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> 
             if later:
                 rows_l = score_pairs(net, later)
                 figures["updated_c0"] = {k: _mean([r[k] for r in rows_l]) for k in FIGURES} | {"n_pairs": len(later)}
+            # What the loop labels: every point of the whole scans, by the network voting over draws (and by one draw).
+            whole = [make_pair(objects[i], j, np.random.default_rng(n), None, noise, n_points=None) for n, (i, j) in enumerate(items)]
+            figures["whole_scans"] = {"n_pairs": len(whole), "draws": VOTE_DRAWS, "points_per_scan": _median([len(p.xyz1) for p in whole])}
+            for name, draws in (("voted", VOTE_DRAWS), ("one_draw", 1)):
+                rows_w = score_pairs(net, whole, lambda p: net.label_scans(p, np.random.default_rng(0), draws))
+                figures["whole_scans"][name] = {k: _mean([r[k] for r in rows_w]) for k in FIGURES} | {"infer_s": _median([r["infer_s"] for r in rows_w])}
             for c in per_cat:  # one picture per category: its first pair
                 k = next(n for n, (i, _) in enumerate(items) if objects[i]["category"] == c)
                 p = pairs[k]
@@ -342,6 +348,11 @@ def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> 
         u = figures["updated_c0"]
         rows.append((f"ours on pairs with C0 updated after another part ({u['n_pairs']}): mIoU start / end, A_seg start / end",
                      " / ".join(f"{u[k]:.4f}" for k in FIGURES), "-", ""))
+    w = figures["whole_scans"]
+    rows.append((f"ours on every point of the whole scans (median {w['points_per_scan']:.0f} a scan), the loop's labels: "
+                 f"{w['draws']} draws of 4,096 voted / one draw, the rest by the nearest drawn point",
+                 " / ".join(" ".join(f"{w[v][k]:.4f}" for k in FIGURES) for v in ("voted", "one_draw")), "-",
+                 f"{w['voted']['infer_s']:.2f} s a pair voted"))
     rows += [(f"{c}: mIoU start / end, A_seg start / end ({v['n_pairs']} pairs)", " / ".join(f"{v[k]:.4f}" for k in FIGURES), "-", "")
              for c, v in figures["per_category"].items()]
     rows.append(("motion vector", "ground truth + 5x the fit's error (said in the JSON)", "", ""))

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
-from scipy.spatial import cKDTree
 
 from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
@@ -33,7 +32,9 @@ from perception.systems import perception_diagram, point_cloud
 from planning.motion_fit import FittedMotion, disturbed
 from planning.opening import OpeningConfig
 
-MIN_MOVING_POINTS = 30  # the segmentation must find at least this many moving points in C0 to call it a part
+# The segmentation must find at least this many moving points in the static cloud (about 8,000) to call it a part:
+# the 30 of the network's 4,096 it counted before it labelled every point.
+MIN_MOVING_POINTS = 60
 
 
 @dc.dataclass
@@ -261,29 +262,24 @@ class Loop:
         c1.save(iter_dir)
         record["registration_error_mm"] = c1.view_errors_mm.tolist()  # evaluation: each view of C1 against the truth
 
-        # Segmentation (loop step 7) on the static cloud and C1, 4,096 points each, with M.
+        # Segmentation (loop step 7): every point of the static cloud and of C1, with M (the network votes over draws of 4,096).
         t0 = time.perf_counter()
         self.say(f"iter {k} | segmentation")
         M = self.motion_n(o.fit)
         S = state.static
-        i0 = farthest_point_indices(S.points, PAPER.n_points, self.rng)
-        i1 = farthest_point_indices(c1.points, PAPER.n_points, self.rng)
         ids0, int0 = self.truth.labels(S.points)
         part = self.moving[opened] if record["opened_part"] else -1
         t0_labels, t1_labels = pair_labels(S.points, ids0, int0, c1.points, c1.part_ids, c1.interior, part)
-        l0, l1 = self.perception.segment(self.to_norm(S.points[i0]), S.normals[i0], self.to_norm(c1.points[i1]), c1.normals[i1], M,
-                                         start_labels=t0_labels[i0], end_labels=t1_labels[i1])
-        record["segmentation"] = {"mIoU_start": mean_iou(l0, t0_labels[i0], len(START_CLASSES)),
-                                  "mIoU_end": mean_iou(l1, t1_labels[i1], len(END_CLASSES)),
-                                  "A_seg_start": segmentation_accuracy(l0, t0_labels[i0]),
-                                  "A_seg_end": segmentation_accuracy(l1, t1_labels[i1])}
-        segmentation_picture(self.to_norm(S.points[i0]), self.to_norm(c1.points[i1]), (l0, l1), (t0_labels[i0], t1_labels[i1]),
+        L0, L1 = self.perception.segment(self.to_norm(S.points), S.normals, self.to_norm(c1.points), c1.normals, M,
+                                         start_labels=t0_labels, end_labels=t1_labels)
+        record["segmentation"] = {"mIoU_start": mean_iou(L0, t0_labels, len(START_CLASSES)),
+                                  "mIoU_end": mean_iou(L1, t1_labels, len(END_CLASSES)),
+                                  "A_seg_start": segmentation_accuracy(L0, t0_labels),
+                                  "A_seg_end": segmentation_accuracy(L1, t1_labels)}
+        segmentation_picture(self.to_norm(S.points), self.to_norm(c1.points), (L0, L1), (t0_labels, t1_labels),
                              self.to_norm(self.c0.camera_poses[0][:3, 3]), iter_dir / "segmentation.png", f"iteration {k}")
-        # Every point of both full clouds takes the label of its nearest labelled point.
-        L0 = l0[cKDTree(S.points[i0]).query(S.points)[1]]
-        L1 = l1[cKDTree(c1.points[i1]).query(c1.points)[1]]
         self.clock("segmentation", t0)
-        n_moving = int(np.count_nonzero(l0 == MOVING))
+        n_moving = int(np.count_nonzero(L0 == MOVING))
         if n_moving < MIN_MOVING_POINTS:
             # The cup moved along a fitted path, yet C1 shows nothing moved: the part swung back when
             # let go (a bottom-hinged door below its balance angle does). Pulling it again would end the

@@ -127,9 +127,10 @@ def training_motion(d, j: int, contact_world: np.ndarray, rng: np.random.Generat
 
 
 def make_pair(d, j: int, rng: np.random.Generator, updated_with: int | None = None, noise: MotionNoise | None = MotionNoise(),
-              n_points: int = PAPER.n_points) -> ScanPair:
+              n_points: int | None = PAPER.n_points) -> ScanPair:
     """The labelled pair of part ``d['part'][j]``: C0 at rest, or updated after part ``updated_with``
-    (an index into ``d['part']``) as the loop would hold it; ``noise`` None puts the exact motion."""
+    (an index into ``d['part']``) as the loop would hold it; ``noise`` None puts the exact motion;
+    ``n_points`` None keeps the whole scans (what the loop labels, ``SegmentationNet.label_scans``)."""
     T = d["T_NS"]
     part = int(d["part"][j])
     pts0, nrm0, ids0, int0 = (d[k][0] for k in ("points", "normals", "part_ids", "interior"))
@@ -147,10 +148,11 @@ def make_pair(d, j: int, rng: np.random.Generator, updated_with: int | None = No
     contacts = pts0[(ids0 == part) & ~int0]
     contacts = contacts if len(contacts) else pts1[ids1 == part]
     contact = contacts[rng.integers(len(contacts))]
-    i0 = farthest_point_indices(pts0, n_points, rng)
-    i1 = farthest_point_indices(pts1, n_points, rng)
-    pts0, nrm0, labels0 = pts0[i0], nrm0[i0], labels0[i0]
-    pts1, nrm1, labels1 = pts1[i1], nrm1[i1], labels1[i1]
+    if n_points is not None:
+        i0 = farthest_point_indices(pts0, n_points, rng)
+        i1 = farthest_point_indices(pts1, n_points, rng)
+        pts0, nrm0, labels0 = pts0[i0], nrm0[i0], labels0[i0]
+        pts1, nrm1, labels1 = pts1[i1], nrm1[i1], labels1[i1]
     motion = training_motion(d, j, contact, rng, noise or MotionNoise(0.0, 0.0))
     return ScanPair(_to_frame(T, pts0), nrm0.astype(np.float32), _to_frame(T, pts1), nrm1.astype(np.float32), motion,
                     labels0.astype(np.int64), labels1.astype(np.int64))

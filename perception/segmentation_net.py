@@ -6,6 +6,8 @@ neighbourhoods span both states; the 7-d motion vector M is appended to every po
 64-d feature; two residual-MLP heads label C0 (static / moving) and C1 (static / moving /
 revealed interior). Two ablations of the paper share the module: ``wo_motion`` (no M) and
 ``baseline`` (each scan encoded on its own, so no neighbourhood spans the two states).
+``label_scans`` labels every point of two whole scans (the loop's hold about 8,000 each) by
+voting over several draws of 4,096.
 """
 
 from __future__ import annotations
@@ -15,15 +17,21 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import nn
 
+from drake_recon.config import PAPER
 from drake_recon.errors import InputError
 from perception.backbone import BackboneConfig, PointBackbone, mlp
+from perception.sampling import farthest_point_indices
 from perception.segmentation_data import END_CLASSES, START_CLASSES, ScanPair
 from perception.weights import OPENED_SLACK, backbone_config, check_cloud, load_weights, save_weights
 
 VARIANTS = ("full", "wo_motion", "baseline")
 MOTION_DIM = 7
+# FPS draws voted on in ``label_scans``. On the 79 validation pairs' whole scans (mIoU start / end):
+# one draw, the rest labelled by the nearest drawn point, 0.969 / 0.897; 4 draws 0.977 / 0.914; 8 draws 0.979 / 0.920.
+VOTE_DRAWS = 8
 
 
 @dc.dataclass(frozen=True)
@@ -79,17 +87,39 @@ class SegmentationNet(nn.Module):
         flag = torch.full_like(xyz[..., :1], source)
         return centred, torch.cat([centred, normals, flag], -1)
 
-    @torch.no_grad()
     def predict(self, pair: ScanPair) -> tuple[np.ndarray, np.ndarray]:
-        """Labels of C0 (N0,) in START_CLASSES and of C1 (N1,) in END_CLASSES."""
+        """Labels of C0 (N0,) in START_CLASSES and of C1 (N1,) in END_CLASSES, the network run once on the pair."""
+        m = self._checked_motion(pair)
+        p0, p1 = self._probabilities(pair.xyz0, pair.normals0, pair.xyz1, pair.normals1, m)
+        return p0.argmax(-1), p1.argmax(-1)
+
+    def label_scans(self, pair: ScanPair, rng: np.random.Generator, draws: int = VOTE_DRAWS) -> tuple[np.ndarray, np.ndarray]:
+        """Labels of every point of two whole scans: the network on ``draws`` FPS draws of PAPER.n_points a
+        scan, combined by ``vote``. One draw leaves half of an 8,192-point scan to a neighbour's answer."""
+        m = self._checked_motion(pair)
+        drawn: tuple[list, list] = ([], [])
+        probabilities: tuple[list, list] = ([], [])
+        for _ in range(draws):
+            i0, i1 = (farthest_point_indices(xyz, PAPER.n_points, rng) for xyz in (pair.xyz0, pair.xyz1))
+            p0, p1 = self._probabilities(pair.xyz0[i0], pair.normals0[i0], pair.xyz1[i1], pair.normals1[i1], m)
+            for k, (i, p) in enumerate(((i0, p0), (i1, p1))):
+                drawn[k].append(i)
+                probabilities[k].append(p)
+        return (vote(pair.xyz0, drawn[0], probabilities[0]).argmax(-1), vote(pair.xyz1, drawn[1], probabilities[1]).argmax(-1))
+
+    def _checked_motion(self, pair: ScanPair) -> np.ndarray:
         check_cloud(pair.xyz0, pair.normals0, "segmentation network (start scan)")
         check_cloud(pair.xyz1, pair.normals1, "segmentation network (end scan)", OPENED_SLACK)
         m = np.asarray(pair.motion, np.float32)
         if m.shape != (MOTION_DIM,) or not np.isfinite(m).all():
             raise InputError(f"the motion vector must be 7 finite numbers (type, axis point, axis direction), got {m.shape}")
+        return m
+
+    @torch.no_grad()
+    def _probabilities(self, xyz0, normals0, xyz1, normals1, motion) -> tuple[np.ndarray, np.ndarray]:
         self.eval()
-        l0, l1 = self(*(_batch_of_one(a) for a in (pair.xyz0, pair.normals0, pair.xyz1, pair.normals1, m)))
-        return l0[0].argmax(-1).numpy(), l1[0].argmax(-1).numpy()
+        l0, l1 = self(*(_batch_of_one(a) for a in (xyz0, normals0, xyz1, normals1, motion)))
+        return torch.softmax(l0[0], -1).numpy(), torch.softmax(l1[0], -1).numpy()
 
     def save(self, path: Path, card: dict) -> None:
         save_weights(path, dc.asdict(self.config), self.state_dict(), card)
@@ -103,6 +133,26 @@ class SegmentationNet(nn.Module):
         net.load_state_dict(blob["state"])
         net.card = blob.get("card", {})
         return net.eval()
+
+
+def vote(xyz: np.ndarray, drawn: list[np.ndarray], probabilities: list[np.ndarray]) -> np.ndarray:
+    """Class probabilities (N, C) of every point of a cloud from draws of it (``drawn[k]`` indexes the points
+    draw k held, ``probabilities[k]`` the network's answers there): the mean over the draws that held a
+    point, and for a point no draw held, its nearest drawn point's. A neighbour's answer stands in only
+    where no draw gives the point's own: mixed into every point's mean, it left 8 draws at 0.977 / 0.910 on
+    the validation pairs' whole scans (mIoU start / end), against 0.979 / 0.920."""
+    n_classes = probabilities[0].shape[1]
+    total, count = np.zeros((len(xyz), n_classes)), np.zeros(len(xyz))
+    for i, p in zip(drawn, probabilities):
+        np.add.at(total, i, p)
+        np.add.at(count, i, 1.0)
+    held = count > 0
+    out = np.empty_like(total)
+    out[held] = total[held] / count[held, None]
+    if not held.all():
+        anchors = np.flatnonzero(held)
+        out[~held] = out[anchors[cKDTree(xyz[anchors]).query(xyz[~held])[1]]]
+    return out
 
 
 def _batch_of_one(a) -> torch.Tensor:

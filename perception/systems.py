@@ -13,7 +13,7 @@ from drake_recon.errors import InputError
 from perception.completion_net import CompletionNet, complete_part
 from perception.interaction_net import InteractionNet
 from perception.segmentation_data import ScanPair
-from perception.segmentation_net import MOTION_DIM, SegmentationNet
+from perception.segmentation_net import MOTION_DIM, VOTE_DRAWS, SegmentationNet
 
 
 class InteractionSystem(LeafSystem):
@@ -40,13 +40,15 @@ class InteractionSystem(LeafSystem):
 
 
 class SegmentationSystem(LeafSystem):
-    """C0 and C1 (point clouds in the normalised frame, with normals) and the motion vector M in;
-    labels of C0 (static / moving) and of C1 (static / moving / revealed interior) out. The
-    network runs once per new input (a cache entry on the three ports)."""
+    """C0 and C1 (whole scans in the normalised frame, with normals) and the motion vector M in;
+    labels of every point of C0 (static / moving) and of C1 (static / moving / revealed interior)
+    out, voted over ``draws`` draws of 4,096 points (``SegmentationNet.label_scans``). The network
+    runs once per new input (a cache entry on the three ports). Seeded, so the same input gives
+    the same labels."""
 
-    def __init__(self, net: SegmentationNet):
+    def __init__(self, net: SegmentationNet, draws: int = VOTE_DRAWS, seed: int = 0):
         super().__init__()
-        self.net = net
+        self.net, self.draws, self.seed = net, draws, seed
         self.start = self.DeclareAbstractInputPort("start_cloud", AbstractValue.Make(PointCloud(0)))
         self.end = self.DeclareAbstractInputPort("end_cloud", AbstractValue.Make(PointCloud(0)))
         self.motion = self.DeclareVectorInputPort("motion", BasicVector(MOTION_DIM))
@@ -63,7 +65,7 @@ class SegmentationSystem(LeafSystem):
         if not (start.has_normals() and end.has_normals()):
             raise InputError("the segmentation system needs point clouds with normals")
         pair = ScanPair(start.xyzs().T, start.normals().T, end.xyzs().T, end.normals().T, np.asarray(self.motion.Eval(context)))
-        value.set_value(self.net.predict(pair))
+        value.set_value(self.net.label_scans(pair, np.random.default_rng(self.seed), self.draws))
 
 
 class CompletionSystem(LeafSystem):

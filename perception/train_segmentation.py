@@ -21,6 +21,7 @@ import dataclasses as dc
 import math
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -138,12 +139,14 @@ def loss_of(net: SegmentationNet, batch: dict, start_weight: float, lovasz_weigh
     return start_weight * start + (1 - start_weight) * end, {k: v.item() for k, v in parts.items()}
 
 
-def score_pairs(net: SegmentationNet, pairs: list[ScanPair]) -> list[dict]:
-    """The four figures of each pair, and its inference time."""
+def score_pairs(net: SegmentationNet, pairs: list[ScanPair], label: Callable[[ScanPair], tuple] | None = None) -> list[dict]:
+    """The four figures of each pair, and its inference time; ``label`` (default the network once, ``net.predict``)
+    gives the pair's labels."""
+    label = label or net.predict
     rows = []
     for p in pairs:
         t = time.perf_counter()
-        y0, y1 = net.predict(p)
+        y0, y1 = label(p)
         rows.append({"mIoU_start": mean_iou(y0, p.labels0, len(START_CLASSES)), "mIoU_end": mean_iou(y1, p.labels1, len(END_CLASSES)),
                      "A_seg_start": segmentation_accuracy(y0, p.labels0), "A_seg_end": segmentation_accuracy(y1, p.labels1),
                      "infer_s": time.perf_counter() - t,

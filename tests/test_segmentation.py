@@ -14,7 +14,7 @@ from drake_recon.metrics import mean_iou, segmentation_accuracy
 from perception.cloud_update import (PANEL_THICKNESS, Cloud, dominant_plane, masked_exterior, merge, opened_amount, panel_angle, part_cloud,
                                      undo_motion, update_static)
 from perception.segmentation_data import MOVING, REVEALED, STATIC, SegmentationDataConfig, make_pair, object_pairs
-from perception.segmentation_net import VARIANTS, SegmentationNet, SegmentationNetConfig
+from perception.segmentation_net import VARIANTS, VOTE_DRAWS, SegmentationNet, SegmentationNetConfig, vote
 from perception.systems import SegmentationSystem, point_cloud
 from perception.train_segmentation import MODEL_FILES, SegTrainConfig, lovasz_softmax, train
 
@@ -134,18 +134,37 @@ def test_a_fine_tune_goes_on_from_weights_and_says_so(tiny_segmentation, tmp_pat
         train(SegTrainConfig(data=data, out=str(tmp_path / "x.pt"), variant="baseline", epochs=1, init=str(out)), quiet=True)
 
 
-def test_leaf_system_matches_predict(tiny_segmentation, pairs_data):
+def test_leaf_system_labels_every_point_of_the_whole_scans(tiny_segmentation, pairs_data):
     net = SegmentationNet.load(tiny_segmentation[0])
-    system = SegmentationSystem(net)
+    system = SegmentationSystem(net, seed=3)
     context = system.CreateDefaultContext()
-    pair = make_pair(pairs_data, 1, np.random.default_rng(0))
+    pair = make_pair(pairs_data, 1, np.random.default_rng(0), n_points=None)
+    assert len(pair.xyz0) > 4096 and len(pair.xyz1) > 4096
     system.GetInputPort("start_cloud").FixValue(context, point_cloud(pair.xyz0, pair.normals0))
     system.GetInputPort("end_cloud").FixValue(context, point_cloud(pair.xyz1, pair.normals1))
     system.GetInputPort("motion").FixValue(context, pair.motion.astype(float))
     y0 = system.GetOutputPort("start_labels").Eval(context)
     y1 = system.GetOutputPort("end_labels").Eval(context)
-    p0, p1 = net.predict(pair)
+    assert y0.shape == (len(pair.xyz0),) and y1.shape == (len(pair.xyz1),)
+    p0, p1 = net.label_scans(pair, np.random.default_rng(3), VOTE_DRAWS)
     assert np.array_equal(y0, p0) and np.array_equal(y1, p1)
+
+
+def test_one_draw_of_a_pair_of_the_networks_size_is_its_own_answer(tiny_segmentation, pairs_data):
+    net = SegmentationNet.load(tiny_segmentation[0])
+    pair = make_pair(pairs_data, 0, np.random.default_rng(0))
+    for a, b in zip(net.label_scans(pair, np.random.default_rng(0), draws=1), net.predict(pair)):
+        assert np.array_equal(a, b)
+
+
+def test_the_vote_averages_a_points_own_answers_and_borrows_only_where_it_has_none():
+    xyz = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0], [3, 0, 0], [4, 0, 0], [4.4, 0, 0]])
+    drawn = [np.array([0, 1, 2]), np.array([2, 3, 4])]
+    probabilities = [np.array([[1.0, 0], [0.9, 0.1], [0.8, 0.2]]), np.array([[0.0, 1], [0.3, 0.7], [0.4, 0.6]])]
+    p = vote(xyz, drawn, probabilities)
+    assert np.allclose(p[2], [0.4, 0.6])  # held by both draws: their mean
+    assert np.allclose(p[:2], probabilities[0][:2]) and np.allclose(p[3:5], probabilities[1][1:])
+    assert np.allclose(p[5], p[4])  # held by none: its nearest drawn point's
 
 
 def test_bad_input_is_refused(tiny_segmentation, pairs_data, tmp_path, capsys):
