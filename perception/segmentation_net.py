@@ -29,8 +29,8 @@ from perception.weights import OPENED_SLACK, backbone_config, check_cloud, load_
 
 VARIANTS = ("full", "wo_motion", "baseline")
 MOTION_DIM = 7
-# FPS draws voted on in ``label_scans``. On the 79 validation pairs' whole scans (mIoU start / end):
-# one draw, the rest labelled by the nearest drawn point, 0.969 / 0.897; 4 draws 0.977 / 0.914; 8 draws 0.979 / 0.920.
+# FPS draws voted on in ``label_scans``. On the 79 validation pairs' whole scans, every point scored (mIoU start / end):
+# one draw, the rest labelled by the nearest drawn point, 0.967 / 0.896; 8 draws 0.978 / 0.917.
 VOTE_DRAWS = 8
 
 
@@ -139,8 +139,8 @@ def vote(xyz: np.ndarray, drawn: list[np.ndarray], probabilities: list[np.ndarra
     """Class probabilities (N, C) of every point of a cloud from draws of it (``drawn[k]`` indexes the points
     draw k held, ``probabilities[k]`` the network's answers there): the mean over the draws that held a
     point, and for a point no draw held, its nearest drawn point's. A neighbour's answer stands in only
-    where no draw gives the point's own: mixed into every point's mean, it left 8 draws at 0.977 / 0.910 on
-    the validation pairs' whole scans (mIoU start / end), against 0.979 / 0.920."""
+    where no draw gives the point's own: on the same 8 draws of the validation pairs' whole scans, mixed into
+    every point's mean, it gave 0.977 / 0.910 (mIoU start / end) against 0.979 / 0.920."""
     n_classes = probabilities[0].shape[1]
     total, count = np.zeros((len(xyz), n_classes)), np.zeros(len(xyz))
     for i, p in zip(drawn, probabilities):
