@@ -350,8 +350,8 @@ def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> 
                      " / ".join(f"{u[k]:.4f}" for k in FIGURES), "-", ""))
     w = figures["whole_scans"]
     rows.append((f"ours on every point of the whole scans (median {w['points_per_scan']:.0f} a scan), the loop's labels: "
-                 f"{w['draws']} draws of 4,096 voted / one draw, the rest by the nearest drawn point",
-                 " / ".join(" ".join(f"{w[v][k]:.4f}" for k in FIGURES) for v in ("voted", "one_draw")), "-",
+                 f"{w['draws']} draws of 4,096 voted; one draw, the rest by the nearest drawn point",
+                 "; ".join(" / ".join(f"{w[v][k]:.4f}" for k in FIGURES) for v in ("voted", "one_draw")), "-",
                  f"{w['voted']['infer_s']:.2f} s a pair voted"))
     rows += [(f"{c}: mIoU start / end, A_seg start / end ({v['n_pairs']} pairs)", " / ".join(f"{v[k]:.4f}" for k in FIGURES), "-", "")
              for c, v in figures["per_category"].items()]
