@@ -89,14 +89,14 @@ class SegmentationNet(nn.Module):
 
     def predict(self, pair: ScanPair) -> tuple[np.ndarray, np.ndarray]:
         """Labels of C0 (N0,) in START_CLASSES and of C1 (N1,) in END_CLASSES, the network run once on the pair."""
-        m = self._checked_motion(pair)
+        m = self._checked(pair)
         p0, p1 = self._probabilities(pair.xyz0, pair.normals0, pair.xyz1, pair.normals1, m)
         return p0.argmax(-1), p1.argmax(-1)
 
     def label_scans(self, pair: ScanPair, rng: np.random.Generator, draws: int = VOTE_DRAWS) -> tuple[np.ndarray, np.ndarray]:
         """Labels of every point of two whole scans: the network on ``draws`` FPS draws of PAPER.n_points a
         scan, combined by ``vote``. One draw leaves half of an 8,192-point scan to a neighbour's answer."""
-        m = self._checked_motion(pair)
+        m = self._checked(pair)
         drawn: tuple[list, list] = ([], [])
         probabilities: tuple[list, list] = ([], [])
         for _ in range(draws):
@@ -107,7 +107,8 @@ class SegmentationNet(nn.Module):
                 probabilities[k].append(p)
         return (vote(pair.xyz0, drawn[0], probabilities[0]).argmax(-1), vote(pair.xyz1, drawn[1], probabilities[1]).argmax(-1))
 
-    def _checked_motion(self, pair: ScanPair) -> np.ndarray:
+    def _checked(self, pair: ScanPair) -> np.ndarray:
+        """The pair's motion vector, once both clouds and it are found fit for the network."""
         check_cloud(pair.xyz0, pair.normals0, "segmentation network (start scan)")
         check_cloud(pair.xyz1, pair.normals1, "segmentation network (end scan)", OPENED_SLACK)
         m = np.asarray(pair.motion, np.float32)
