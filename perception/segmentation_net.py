@@ -97,15 +97,9 @@ class SegmentationNet(nn.Module):
         """Labels of every point of two whole scans: the network on ``draws`` FPS draws of PAPER.n_points a
         scan, combined by ``vote``. One draw leaves half of an 8,192-point scan to a neighbour's answer."""
         m = self._checked(pair)
-        drawn: tuple[list, list] = ([], [])
-        probabilities: tuple[list, list] = ([], [])
-        for _ in range(draws):
-            i0, i1 = (farthest_point_indices(xyz, PAPER.n_points, rng) for xyz in (pair.xyz0, pair.xyz1))
-            p0, p1 = self._probabilities(pair.xyz0[i0], pair.normals0[i0], pair.xyz1[i1], pair.normals1[i1], m)
-            for k, (i, p) in enumerate(((i0, p0), (i1, p1))):
-                drawn[k].append(i)
-                probabilities[k].append(p)
-        return (vote(pair.xyz0, drawn[0], probabilities[0]).argmax(-1), vote(pair.xyz1, drawn[1], probabilities[1]).argmax(-1))
+        drawn = [tuple(farthest_point_indices(xyz, PAPER.n_points, rng) for xyz in (pair.xyz0, pair.xyz1)) for _ in range(draws)]
+        answers = [self._probabilities(pair.xyz0[i0], pair.normals0[i0], pair.xyz1[i1], pair.normals1[i1], m) for i0, i1 in drawn]
+        return tuple(vote(xyz, [d[k] for d in drawn], [a[k] for a in answers]).argmax(-1) for k, xyz in enumerate((pair.xyz0, pair.xyz1)))
 
     def _checked(self, pair: ScanPair) -> np.ndarray:
         """The pair's motion vector, once both clouds and it are found fit for the network."""
@@ -141,7 +135,7 @@ def vote(xyz: np.ndarray, drawn: list[np.ndarray], probabilities: list[np.ndarra
     draw k held, ``probabilities[k]`` the network's answers there): the mean over the draws that held a
     point, and for a point no draw held, its nearest drawn point's. A neighbour's answer stands in only
     where no draw gives the point's own: on the same 8 draws of the validation pairs' whole scans, mixed into
-    every point's mean, it gave 0.977 / 0.910 (mIoU start / end) against 0.979 / 0.920."""
+    every point's mean it gave 0.977 / 0.910 (mIoU start / end), weighted a hundredth of a point's own 0.979 / 0.920."""
     n_classes = probabilities[0].shape[1]
     total, count = np.zeros((len(xyz), n_classes)), np.zeros(len(xyz))
     for i, p in zip(drawn, probabilities):
