@@ -29,6 +29,10 @@ MIN_POINTS = 64  # fewer points give the network nothing to complete
 FLAT = 2e-3  # smallest/largest principal spread below this: a plane (real panels, seen with depth noise, stay above)
 THIN = 1e-2  # second/largest below this: a line
 SLAB = 0.01  # normalised units; the thickness given to a flat cloud
+# The static body (M = 0) is completed from this many FPS draws of its input, the outputs together: one output's
+# 4,096 points leave its outer and inner faces 3-5 cm apart, sparser than the mesher needs (bench_full39's 14 bodies:
+# interior coverage of the body 0.70 -> 0.74, E_recon CD 2.00 -> 1.98, /tmp script on the saved clouds).
+BODY_DRAWS = 4
 # A moving part's network point lying this many of the completion's own spacings behind the nearest scanned point
 # of each of two opposite faces (within MATERIAL_REACH spacings) is inside the part's material: the network fills a
 # door's 2-3 cm between its scanned outer and inner faces (bench_full30's clouds), and UNDC then keeps one face or the
@@ -195,9 +199,13 @@ def complete_part(net: CompletionNet, partial: np.ndarray, motion: np.ndarray, r
         offsets = rng.uniform(-SLAB / 2, SLAB / 2, len(partial))[:, None] * normal
         return np.concatenate([partial, partial + offsets]), f"a {SLAB} thick slab: the points lie on a plane"
     frame = PartFrame.of(partial)
-    x = frame.to(partial[farthest_point_indices(partial, net.config.n_input, rng)])
-    completed = frame.back(net.complete(x, frame.motion(np.asarray(motion, np.float32))))
-    if normals is None or not np.any(motion):
+    m = frame.motion(np.asarray(motion, np.float32))
+    draws = 1 if np.any(motion) else BODY_DRAWS
+    completed = np.concatenate([frame.back(net.complete(frame.to(partial[farthest_point_indices(partial, net.config.n_input, rng)]), m))
+                                for _ in range(draws)])
+    if not np.any(motion):
+        return completed, f"completed by the network ({draws} draws of the input)"
+    if normals is None:
         return completed, "completed by the network"
     inside = inside_material(partial, np.asarray(normals, float), completed)
     return completed[~inside], f"completed by the network; {inside.sum()} points between two opposite scanned faces left out"

@@ -3,12 +3,13 @@
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer, emd
 from perception.completion_data import CompletionDataConfig, moving_partial, object_surfaces, static_partial
-from perception.completion_net import CompletionNet, PartFrame, complete_part, inside_material
+from perception.completion_net import BODY_DRAWS, CompletionNet, PartFrame, complete_part, inside_material
 from perception.meshing import MESHERS, mesh_cloud, surface_samples
 from perception.segmentation_data import SegmentationDataConfig, object_pairs
 from perception.train_completion import CompletionSample, CompletionTrainConfig, loss_of, train
@@ -67,7 +68,11 @@ def test_training_steps_reduce_the_loss_on_one_part(storage):
     carved, how = complete_part(net, partial, sample.motion, np.random.default_rng(0), np.tile([0.0, 0.0, 1.0], (len(partial), 1)))
     assert len(carved) == 4096 and "; 0 points between two opposite scanned faces left out" in how  # normals one way: one face
     body = complete_part(net, partial, np.zeros(7), np.random.default_rng(0), np.tile([0.0, 0.0, 1.0], (len(partial), 1)))
-    assert body[1] == "completed by the network"  # the static body keeps the network's cloud whole
+    # The static body keeps the network's cloud whole, and has it from BODY_DRAWS draws of its input: as many
+    # different outputs, not one repeated.
+    assert body[1] == f"completed by the network ({BODY_DRAWS} draws of the input)" and body[0].shape == (BODY_DRAWS * 4096, 3)
+    one, other = body[0][:4096], body[0][4096:8192]
+    assert cKDTree(one).query(other)[0].mean() > 1e-4
 
 
 def test_what_lies_between_a_panels_two_scanned_faces_is_inside_it_and_what_lies_behind_one_face_is_not():
