@@ -58,10 +58,13 @@ class CameraConfig:
 class ScanConfig:
     camera: CameraConfig = dc.field(default_factory=CameraConfig)
     noise: NoiseConfig = dc.field(default_factory=NoiseConfig)
-    first_view_distance: float = 2.6  # m from the object's placement, in front
+    first_view_distance: float = 2.6  # m from the object's placement, in front: the first look, where the robot starts
     first_view_height: float = 1.1  # m; about the Fetch head with the torso half up
     side_view_azimuth_deg: float = 45.0  # the two side views, either side of the front
-    side_view_margin: float = 1.35  # distance so the estimated box fills 1/margin of the view
+    view_margin: float = 1.35  # the front and side views' distance: the estimated box fills 1/margin of the view
+    # The front view taken as near as view_margin allows, after a first look from where the robot stands. Off until the
+    # networks are trained on such scans: untrained, they pulled a microwave's control panel 7 times (README, stop 38).
+    near_front_view: bool = False
     normal_knn: int = 24
     n_points: int = 8192  # fixed count after farthest-point sampling
     raw_cap: int = 60000  # points kept (uniformly at random) before FPS, for speed

@@ -29,6 +29,7 @@ SAME_SIDE = 0.2  # cosine between a point's normal and a dome view direction: th
 SAME_FACE = 0.004  # m; a dome point this close lies on the same face (the thinnest wall is 8 mm)
 HIDDEN_PIXEL = 8  # C0's depth buffer for hidden_at_rest: 8 x 8 camera pixels a cell (8,192 points leave finer cells empty)
 HIDDEN_MARGIN = 0.02  # m behind C0's surface on the line of sight: hidden at rest
+NEARER = 0.1  # m: a nearer front view that gains less than this is not worth another view (a drive, for the robot)
 
 
 @dc.dataclass
@@ -202,7 +203,7 @@ class Scanner:
 
     # --- the paper's three views --------------------------------------------------------
     def front_view(self) -> np.ndarray:
-        """The first view: in front of the object's placement, where the robot starts."""
+        """The first look: in front of the object's placement, where the robot starts."""
         c = self.config
         X_WO = self.world.X_WO
         front = X_WO[:3, 0] * np.array([1.0, 1.0, 0.0])
@@ -211,12 +212,31 @@ class Scanner:
         eye = base + c.first_view_distance * front + np.array([0.0, 0.0, c.first_view_height])
         return look_at(eye, base + np.array([0.0, 0.0, 0.7]))
 
+    def nearer_front_view(self, points: np.ndarray, X_look: np.ndarray) -> np.ndarray | None:
+        """With ``near_front_view`` on, the scan's front view: on the line from the box estimated from the first
+        look's ``points`` toward that look's camera ``X_look``, as near as ``view_margin`` lets the box fill the
+        view and no farther than the look; None where it is off or gains less than NEARER. The depth noise grows
+        with the square of the distance (7 mm at 2.6 m, 2 mm at 1.4 m, a microwave's distance), and the paper's
+        cameras stand 2.5 box sizes off, not at a fixed distance."""
+        c = self.config
+        if not c.near_front_view:
+            return None
+        center, dist = self._box_distance(points)
+        toward = (X_look[:3, 3] - center) * np.array([1.0, 1.0, 0.0])
+        eye = center + min(dist, float(np.linalg.norm(toward))) * toward / np.linalg.norm(toward)
+        eye[2] = c.first_view_height
+        return look_at(eye, center) if np.linalg.norm(eye - X_look[:3, 3]) > NEARER else None
+
+    def _box_distance(self, points: np.ndarray) -> tuple[np.ndarray, float]:
+        """The centre of the box around ``points`` and the distance from which it fills 1/``view_margin`` of the view."""
+        lo, hi = points.min(0), points.max(0)
+        center, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
+        return center, self.config.view_margin * radius / np.tan(np.deg2rad(self.config.camera.fov_y_deg) / 2)
+
     def side_views(self, points: np.ndarray, X_front: np.ndarray) -> list[np.ndarray]:
         """Two views from the front sides, aimed at the box estimated from the front view's points."""
         c = self.config
-        lo, hi = points.min(0), points.max(0)
-        center, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2
-        dist = c.side_view_margin * radius / np.tan(np.deg2rad(c.camera.fov_y_deg) / 2)
+        center, dist = self._box_distance(points)
         toward = X_front[:3, 3] - center
         az0 = np.arctan2(toward[1], toward[0])
         views = []
@@ -231,11 +251,13 @@ class Scanner:
     def scan(self, context, rng: np.random.Generator, n_points: int | None = None) -> Scan:
         c = self.config
         n_points = n_points or c.n_points
-        X_front = self.front_view()
-        first = self.render(context, X_front, rng)
+        first = self.render(context, self.front_view(), rng)
         if len(first.points) < MIN_POINTS:
             raise InputError("empty scan: the front view sees no object (is it placed in front of the robot?)")
-        views = [first] + [self.render(context, X, rng) for X in self.side_views(first.points, X_front)]
+        X_near = self.nearer_front_view(first.points, first.X_WC)
+        if X_near is not None:
+            first = self.render(context, X_near, rng)
+        views = [first] + [self.render(context, X, rng) for X in self.side_views(first.points, first.X_WC)]
         return self.fuse(context, views, rng, n_points)
 
     def fuse(self, context, views: list["View"], rng: np.random.Generator, n_points: int | None = None) -> Scan:

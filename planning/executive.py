@@ -501,6 +501,11 @@ class Executive:
         if len(first.points) < 200:
             raise InputError("empty scan: the head camera sees no object from where the robot stands")
         center = (first.points.min(0) + first.points.max(0)) / 2
+        X_near = self.scanner.nearer_front_view(first.points, first.X_WC)
+        # A scan of an opened state stands where C0's front view stood: its box, grown by the open part, asks for no nearer one.
+        if X_near is not None and self.drive_to_view(X_near[:3, 3], center):
+            near = self.capture()  # seen through the odometry's drift (C0's views 23 mm off on a microwave): localised on the look
+            first = _moved_view(near, self.correct_belief(near.points, first.points))
         side = []
         for X in self.scanner.side_views(first.points, first.X_WC):
             if self.drive_to_view(X[:3, 3], center):  # fuse the views the robot could take
@@ -553,10 +558,15 @@ class Executive:
         # The hidden test without normals: a cabinet's inner side wall seen through its open door, 2 cm inside the
         # outer face, then stays in, and its length holds the yaw (left out, storage seed 10 nested ended 0.8
         # degrees off, not 0.4, and missed its inner drawer); a fridge's 4-6 cm wall was left 1 degree off either way.
-        T = register(self._comparable(view.points, None, c0, moved), _unmoved(c0.points, moved),  # believed frame -> C0's frame
-                     prior_sigma=self.drift_sigma, pivot=self.q()[self.base])
+        self.correct_belief(self._comparable(view.points, None, c0, moved), _unmoved(c0.points, moved))
+
+    def correct_belief(self, seen: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """Register points seen from here (believed frame) to ``reference`` (the frame the robot keeps), correct
+        the base belief by it, and return it (4x4, believed frame -> reference frame)."""
+        T = register(seen, reference, prior_sigma=self.drift_sigma, pivot=self.q()[self.base])
         self.E = self.E @ np.linalg.inv(T)
         self.q_ref[self.base] = _moved_base(T, self.q_ref[self.base])
+        return T
 
     def pull(self, pull_dir: np.ndarray, max_travel: float = np.inf, normal: np.ndarray | None = None) -> PullRecord:
         """The compliant pull with the paper's stop rule; it also ends once the cup travelled ``max_travel``.

@@ -217,3 +217,16 @@ def test_the_views_of_an_opened_fridge_do_not_slide_along_its_side_walls(object_
         T = done.X_WC @ np.linalg.inv(view.X_WC)
         check = View(mm(f"check{k}_clean_mm"), mm(f"check{k}_points_mm") @ T[:3, :3].T + T[:3, 3], np.zeros(0, int), done.X_WC)
         assert view_error_mm(check) < limit
+
+
+def test_the_robots_near_front_view_is_localised_on_its_first_look(object_dirs):
+    # Driven to the near front view, the robot sees through the odometry's drift: before it localised on the
+    # first look (taken where it started, its pose known), a microwave's C0 stood 23 to 35 mm off (view_errors_mm).
+    scenario = Scenario(object_dir=str(object_dirs("microwave", 0)), robot=RobotConfig(enabled=True))
+    scenario.scan.near_front_view = True
+    world = build_world(scenario)
+    exe = Executive(world, PlanningScene(world), Scanner(world), np.random.default_rng(0))
+    start = exe.capture().X_WC[:3, 3]
+    scan = exe.scan_object()
+    assert np.linalg.norm(scan.camera_poses[0][:2, 3] - start[:2]) > 1.0
+    assert scan.view_errors_mm.max() < 8.0

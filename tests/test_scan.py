@@ -160,3 +160,21 @@ def test_a_views_registration_error_is_measured_through_its_noise(scanner_of):
     off = View(view.clean, view.points @ turned.T + np.array([0.03, 0.0, 0.0]), view.part_ids, view.X_WC)
     shift = np.linalg.norm(view.points @ turned.T + np.array([0.03, 0.0, 0.0]) - view.points, axis=1).mean() * 1000
     assert view_error_mm(off) == pytest.approx(shift, rel=0.05)
+
+
+@pytest.mark.parametrize("category, nearer", [("microwave", True), ("refrigerator", False)])
+def test_the_near_front_view_stands_as_near_as_the_box_allows_and_no_farther_than_the_first_look(object_dirs, category, nearer):
+    scenario = Scenario(object_dir=str(object_dirs(category, 0)))
+    scenario.scan.near_front_view = True
+    scanner = Scanner(build_world(scenario))
+    context = scanner.world.diagram.CreateDefaultContext()
+    look = scanner.render(context, scanner.front_view(), np.random.default_rng(0))
+    X = scanner.nearer_front_view(look.points, look.X_WC)
+    assert (X is not None) == nearer  # a fridge's box asks for more than the 2.6 m the robot starts at
+    if not nearer:
+        return
+    assert np.linalg.norm(X[:2, 3] - look.X_WC[:2, 3]) > 1.0  # a microwave's: 1.3 m from its centre
+    noise = lambda view: np.linalg.norm(view.points - view.clean, axis=1).mean()
+    assert noise(scanner.render(context, X, np.random.default_rng(0))) < 0.5 * noise(look)  # 2.5 mm against 7.4 (mean, noise ~ z^2)
+    scan = scanner.scan(context, np.random.default_rng(1))
+    np.testing.assert_allclose(scan.camera_poses[0][:3, 3], X[:3, 3], atol=0.03)  # the scan's front view is the near one
