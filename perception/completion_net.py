@@ -30,8 +30,8 @@ FLAT = 2e-3  # smallest/largest principal spread below this: a plane (real panel
 THIN = 1e-2  # second/largest below this: a line
 SLAB = 0.01  # normalised units; the thickness given to a flat cloud
 # The static body (M = 0) is completed from this many FPS draws of its input, the outputs together: one output's
-# 4,096 points leave its outer and inner faces 3-5 cm apart, sparser than the mesher needs (bench_full39's 14 bodies:
-# interior coverage of the body 0.70 -> 0.74, E_recon CD 2.00 -> 1.98, /tmp script on the saved clouds).
+# 4,096 points over its outer and inner faces lie a median 0.02-0.03 apart, more than the mesher's cell (bench_full39's
+# 14 bodies re-completed: the body's interior coverage 0.70 -> 0.74, its E_recon CD 2.00 -> 1.98; README, stop 38).
 BODY_DRAWS = 4
 # A moving part's network point lying this many of the completion's own spacings behind the nearest scanned point
 # of each of two opposite faces (within MATERIAL_REACH spacings) is inside the part's material: the network fills a
