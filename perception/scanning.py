@@ -216,8 +216,8 @@ class Scanner:
         """With ``near_front_view`` on, the scan's front view: on the line from the box estimated from the first
         look's ``points`` toward that look's camera ``X_look``, as near as ``view_margin`` lets the box fill the
         view and no farther than the look; None where it is off or gains less than NEARER. The depth noise grows
-        with the square of the distance (7 mm at 2.6 m, 2 mm at 1.4 m, a microwave's distance), and the paper's
-        cameras stand 2.5 box sizes off, not at a fixed distance."""
+        with the square of the distance (sigma 7 mm at 2.6 m; 1.5 mm at the 1 m a microwave's front then stands
+        off), and the paper's cameras stand 2.5 box sizes off, not at a fixed distance."""
         c = self.config
         if not c.near_front_view:
             return None

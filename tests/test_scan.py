@@ -173,8 +173,8 @@ def test_the_near_front_view_stands_as_near_as_the_box_allows_and_no_farther_tha
     assert (X is not None) == nearer  # a fridge's box asks for more than the 2.6 m the robot starts at
     if not nearer:
         return
-    assert np.linalg.norm(X[:2, 3] - look.X_WC[:2, 3]) > 1.0  # a microwave's: 1.3 m from its centre
+    assert np.linalg.norm(X[:2, 3] - look.X_WC[:2, 3]) > 1.0  # a microwave's: 1.4 m nearer, 1.2 m from its centre
     noise = lambda view: np.linalg.norm(view.points - view.clean, axis=1).mean()
-    assert noise(scanner.render(context, X, np.random.default_rng(0))) < 0.5 * noise(look)  # 2.5 mm against 7.4 (mean, noise ~ z^2)
+    assert noise(scanner.render(context, X, np.random.default_rng(0))) < 0.35 * noise(look)  # mean 1.2 mm against 4.8 (sigma ~ z^2)
     scan = scanner.scan(context, np.random.default_rng(1))
     np.testing.assert_allclose(scan.camera_poses[0][:3, 3], X[:3, 3], atol=0.03)  # the scan's front view is the near one
