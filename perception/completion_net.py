@@ -186,7 +186,8 @@ def complete_part(net: CompletionNet, partial: np.ndarray, motion: np.ndarray, r
                   normals: np.ndarray | None = None) -> tuple[np.ndarray, str]:
     """Complete one part's cloud (object's normalised frame) and say how; degenerate clouds get a
     fallback instead of the network: too few points are kept as measured, a line too, a plane
-    becomes a thin slab. A moving part's cloud with its scan ``normals`` (facing out of the surface)
+    becomes a thin slab. The static body (``motion`` all zeros) is completed from BODY_DRAWS draws of its
+    input, the outputs together. A moving part's cloud with its scan ``normals`` (facing out of the surface)
     loses the network's points that lie inside its material (``inside_material``)."""
     partial = np.asarray(partial, float)
     if len(partial) < MIN_POINTS:
