@@ -63,7 +63,8 @@ class ScanConfig:
     side_view_azimuth_deg: float = 45.0  # the two side views, either side of the front
     view_margin: float = 1.35  # the front and side views' distance: the estimated box fills 1/margin of the view
     # The front view taken as near as view_margin allows, after a first look from where the robot stands. Off until the
-    # networks are trained on such scans: untrained, they pulled a microwave's control panel 7 times (README, stop 38).
+    # interaction network stops the loop right on such scans: untrained on them it pulled a microwave's control panel
+    # 7 times, fine-tuned on them the ovens' bodies (README, stop 38).
     near_front_view: bool = False
     normal_knn: int = 24
     n_points: int = 8192  # fixed count after farthest-point sampling
