@@ -47,7 +47,7 @@ def robot_states(job: tuple[str, int, str]) -> list[tuple[np.ndarray, np.ndarray
     c0 = Executive(world, PlanningScene(world), Scanner(world, dome=free.prepare_ground_truth()), rng).scan_object()
     T_NS = scan_frame(c0.points)  # as the loop normalises it
     return [(pts @ T_NS[:3, :3].T + T_NS[:3, 3], nrm, is_live(scores))
-            for pts, nrm, _, _, scores in labelled_states(c0, gt, free_world, free, rng, InteractionDataConfig())]
+            for pts, nrm, _, _, scores in labelled_states(c0.for_interaction, gt, free_world, free, rng, InteractionDataConfig())]
 
 
 def held_out_seeds(per_category: int) -> list[int]:

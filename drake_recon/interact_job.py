@@ -410,7 +410,8 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS:
                   config: LoopConfig, rng, out: Path, say) -> tuple[list[dict], dict]:
     """Select, pull, mask, until Count(I > T_a) < T_c (the paper's loop without segmentation and meshing)."""
     sys_context = system.CreateDefaultContext()
-    masked = np.zeros(len(c0.points), bool)
+    look = c0.for_interaction
+    masked = np.zeros(len(look.points), bool)
     failed: list[np.ndarray] = []
     actions: list[dict] = []
     found: dict[str, dict] = {}
@@ -420,8 +421,8 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS:
     t0 = time.perf_counter()
     while len(actions) < config.max_actions:
         keep = np.flatnonzero(~masked)
-        idx = keep[farthest_point_indices(c0.points[keep], PAPER.n_points, rng)]
-        pts, nrm = c0.points[idx].astype(float), c0.normals[idx]
+        idx = keep[farthest_point_indices(look.points[keep], PAPER.n_points, rng)]
+        pts, nrm = look.points[idx].astype(float), look.normals[idx]
         ti = time.perf_counter()
         system.get_input_port().FixValue(sys_context, point_cloud(_apply(T_NS, pts), nrm))
         I = system.GetOutputPort("interactability").Eval(sys_context)
@@ -452,7 +453,7 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS:
             failed.append(action.point)
             continue
         if name and share[name] > 0.01:
-            masked |= c0.part_ids == moving[name]  # GROUND-TRUTH mask: this job scans no opened state
+            masked |= look.part_ids == moving[name]  # GROUND-TRUTH mask: this job scans no opened state
             if name in found:
                 # The mask missed the point: labelled by the face it lay on (storage seed 5: a door's top edge
                 # under a drawer), it sealed on the drawer found before, and was chosen again 13 times.

@@ -87,7 +87,7 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
         (out / "c0").mkdir(exist_ok=True)
         c0.save(out / "c0")
         scan_picture(c0, out / "c0" / "scan.png", f"C0 of {source.describe()} (colour: true part, for the eye only)")
-        state = LoopState(static=cloud_of(c0), exterior=cloud_of(c0))
+        state = LoopState(static=cloud_of(c0), exterior=cloud_of(c0.for_interaction))
     else:
         c0 = Scan.load(out / "c0" / "scan.npz")
         world.set_joint_positions(exe.context, state.object_q)  # the simulated world as the killed run left it
@@ -186,7 +186,7 @@ def _resume(out: Path, truth: Truth, say) -> LoopState | None:
             shutil.rmtree(stale)  # cut off mid-iteration: redone
     if not records:
         c0 = Scan.load(out / "c0" / "scan.npz")
-        return LoopState(static=cloud_of(c0), exterior=cloud_of(c0))
+        return LoopState(static=cloud_of(c0), exterior=cloud_of(c0.for_interaction))
     last = np.load(out / f"iter_{k - 1}" / "state.npz")
     state = LoopState(static=Cloud(last["static_points"], last["static_normals"]),
                       exterior=Cloud(last["exterior_points"], last["exterior_normals"]), failed=last["failed"].tolist(),

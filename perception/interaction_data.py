@@ -50,7 +50,7 @@ def object_states(category: str, seed: int, config: InteractionDataConfig) -> di
         T_NS = scan_frame(c0.points)
         labeller = Where2ActLabeller(tmp) if config.where2act_pulls else None
         out = {key: [] for key in ("xyz", "normals", "part_ids", "dirs", "scores", "w2a_idx", "w2a_dirs", "w2a_success")}
-        for pts, nrm, ids, dirs, scores in labelled_states(c0, gt, world, scanner, rng, config):
+        for pts, nrm, ids, dirs, scores in labelled_states(c0.for_interaction, gt, world, scanner, rng, config):
             out["xyz"].append((pts @ T_NS[:3, :3].T + T_NS[:3, 3]).astype(np.float32))
             out["normals"].append(nrm.astype(np.float32))
             out["part_ids"].append(ids.astype(np.int8))
@@ -80,7 +80,7 @@ def labelled_states(c0, gt, world, scanner, rng: np.random.Generator, config: In
     for k in sorted({k for m in masks for k in m}):
         context = world.diagram.CreateDefaultContext()
         world.set_open_fractions(context, {gt.parts[k].name: 1.0})
-        ck = scanner.scan(context, rng)
+        ck = scanner.scan(context, rng).for_interaction
         keep = ck.interior & (ck.part_ids == 0)  # P^2: newly seen static interior
         revealed[k] = (ck.points[keep], ck.normals[keep], ck.part_ids[keep])
     joints = {k: (gt.parts[k].joint.type, gt.parts[k].joint.origin_world, gt.parts[k].joint.direction_world) for k in moving}

@@ -46,10 +46,20 @@ class Scan:
     joint_positions: dict[str, float]
     # Evaluation only (the truth behind the simulation): each view's registration error, mm (``view_error_mm``).
     view_errors_mm: np.ndarray = dc.field(default_factory=lambda: np.zeros(0))
+    # A rest scan whose front view was taken nearer (``near_front_view``): the same scan with the first look in
+    # that view's place, fused with the same side views.
+    first_look: Scan | None = None
 
     @property
     def points_norm(self) -> np.ndarray:
         return self.points @ self.T_NW[:3, :3].T + self.T_NW[:3, 3]
+
+    @property
+    def for_interaction(self) -> Scan:
+        """What the interaction network takes: the first look's scan where a nearer front view replaced it. The
+        network learned on scans from where the robot starts; on the nearer one it pulled a microwave's control
+        panel seven times (README, stop 38). The reconstruction takes this scan itself."""
+        return self if self.first_look is None else self.first_look
 
     def save(self, out: Path) -> None:
         out = Path(out)
@@ -61,13 +71,18 @@ class Scan:
         pcd.normals = o3d.utility.Vector3dVector(self.normals.astype(float))
         pcd.colors = o3d.utility.Vector3dVector(part_colors(self.part_ids))
         o3d.io.write_point_cloud(str(out / "scan.ply"), pcd)
+        if self.first_look is not None:
+            (out / "first_look").mkdir(exist_ok=True)
+            self.first_look.save(out / "first_look")
 
     @staticmethod
-    def load(path: Path) -> "Scan":
+    def load(path: Path) -> Scan:
+        path = Path(path)
         d = np.load(path)
+        look = path.parent / "first_look" / path.name
         return Scan(d["points"], d["normals"], d["part_ids"], d["interior"], d["camera_poses"], d["T_NW"],
                     [str(s) for s in d["part_names"]], dict(zip([str(s) for s in d["joint_names"]], d["joint_positions"].tolist())),
-                    d["view_errors_mm"] if "view_errors_mm" in d.files else np.zeros(0))
+                    d["view_errors_mm"] if "view_errors_mm" in d.files else np.zeros(0), Scan.load(look) if look.is_file() else None)
 
 
 def normals_toward(points: np.ndarray, eye: np.ndarray, knn: int) -> np.ndarray:
@@ -255,10 +270,17 @@ class Scanner:
         if len(first.points) < MIN_POINTS:
             raise InputError("empty scan: the front view sees no object (is it placed in front of the robot?)")
         X_near = self.nearer_front_view(first.points, first.X_WC)
-        if X_near is not None:
-            first = self.render(context, X_near, rng)
-        views = [first] + [self.render(context, X, rng) for X in self.side_views(first.points, first.X_WC)]
-        return self.fuse(context, views, rng, n_points)
+        look, first = first, (first if X_near is None else self.render(context, X_near, rng))
+        side = [self.render(context, X, rng) for X in self.side_views(first.points, first.X_WC)]
+        return self.fused_rest_scan(context, look, first, side, rng, n_points)
+
+    def fused_rest_scan(self, context, look: View, front: View, side: list[View], rng: np.random.Generator,
+                        n_points: int | None = None) -> Scan:
+        """The rest scan from its registered views, with its ``first_look`` where the ``front`` view is not the ``look``."""
+        scan = self.fuse(context, [front, *side], rng, n_points)
+        if front is not look:
+            scan.first_look = self.fuse(context, [look, *side], rng, n_points)
+        return scan
 
     def fuse(self, context, views: list["View"], rng: np.random.Generator, n_points: int | None = None) -> Scan:
         """One cloud from registered views: normals per view toward its camera, then FPS."""

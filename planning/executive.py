@@ -501,19 +501,20 @@ class Executive:
         if len(first.points) < 200:
             raise InputError("empty scan: the head camera sees no object from where the robot stands")
         center = (first.points.min(0) + first.points.max(0)) / 2
+        look = first
         X_near = self.scanner.nearer_front_view(first.points, first.X_WC)
         # A scan of an opened state stands where C0's front view stood: its box, grown by the open part, asks for no nearer one.
-        if X_near is not None and self.drive_to_view(X_near[:3, 3], center):
+        if c0 is None and X_near is not None and self.drive_to_view(X_near[:3, 3], center):
             near = self.capture()  # seen through the odometry's drift (C0's views 23 mm off on a microwave): localised on the look
-            first = _moved_view(near, self.correct_belief(near.points, first.points))
+            first = _moved_view(near, self.correct_belief(near.points, look.points))
         side = []
         for X in self.scanner.side_views(first.points, first.X_WC):
             if self.drive_to_view(X[:3, 3], center):  # fuse the views the robot could take
                 side.append(self.capture())
-        views = [first] + [_moved_view(v, register(v.points, first.points)) for v in side]
-        if c0 is not None:
-            views = self.registered_to(c0, moved, views)
-        return self.scanner.fuse(self.context, views, self.rng, n_points)
+        side = [_moved_view(v, register(v.points, first.points)) for v in side]
+        if c0 is None:
+            return self.scanner.fused_rest_scan(self.context, look, first, side, self.rng, n_points)
+        return self.scanner.fuse(self.context, self.registered_to(c0, moved, [first, *side]), self.rng, n_points)
 
     def registered_to(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None, views: list[View]) -> list[View]:
         """The views of an opened state (the first, then the side views registered to it), each brought into
