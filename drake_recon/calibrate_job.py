@@ -44,10 +44,10 @@ def robot_states(job: tuple[str, int, str]) -> list[tuple[np.ndarray, np.ndarray
     free = Scanner(free_world)
     world = build_world(Scenario.with_robot(object_dir))
     rng = np.random.default_rng([CATEGORIES.index(category), seed, 11])
-    c0 = Executive(world, PlanningScene(world), Scanner(world, dome=free.prepare_ground_truth()), rng).scan_object()
-    T_NS = scan_frame(c0.points)  # as the loop normalises it
+    c0 = Executive(world, PlanningScene(world), Scanner(world, dome=free.prepare_ground_truth()), rng).scan_object().for_interaction
+    T_NS = scan_frame(c0.points)  # as the loop normalises the network's input
     return [(pts @ T_NS[:3, :3].T + T_NS[:3, 3], nrm, is_live(scores))
-            for pts, nrm, _, _, scores in labelled_states(c0.for_interaction, gt, free_world, free, rng, InteractionDataConfig())]
+            for pts, nrm, _, _, scores in labelled_states(c0, gt, free_world, free, rng, InteractionDataConfig())]
 
 
 def held_out_seeds(per_category: int) -> list[int]:

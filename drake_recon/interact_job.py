@@ -172,7 +172,7 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
             T_a, why = net.T_a
             loop = LoopConfig(selection=SelectionConfig(T_a=T_a))
             say(f"termination: Count(I > {T_a:.2f}) < {loop.selection.T_c}, T_a {why}")
-        results, extra = _network_loop(exe, world, gt, c0, T_NS, InteractionSystem(net), loop, rng, out, say)
+        results, extra = _network_loop(exe, world, gt, c0, InteractionSystem(net), loop, rng, out, say)
         extra["T_a"] = loop.selection.T_a
     if visualizer is not None:
         visualizer.StopRecording()
@@ -406,11 +406,12 @@ def _unreached(gt: GroundTruth, k: int, reason: str) -> dict:
             "opened_fraction_first_pull": 0.0, "reason": reason, "behind": part.behind}
 
 
-def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS: np.ndarray, system: InteractionSystem,
+def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, system: InteractionSystem,
                   config: LoopConfig, rng, out: Path, say) -> tuple[list[dict], dict]:
     """Select, pull, mask, until Count(I > T_a) < T_c (the paper's loop without segmentation and meshing)."""
     sys_context = system.CreateDefaultContext()
     look = c0.for_interaction
+    T_NS = scan_frame(look.points)  # the network's input in its own scan's box, as it learned
     masked = np.zeros(len(look.points), bool)
     failed: list[np.ndarray] = []
     actions: list[dict] = []
@@ -438,7 +439,7 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, T_NS:
             break
         action = Action(pts[i], D[i] / np.linalg.norm(D[i]), float(I[i]), nrm[i].astype(float))
         if not actions:
-            interactability_picture(_apply(T_NS, pts), I, _apply(T_NS, pts[i]), action.direction, _apply(T_NS, c0.camera_poses[0][:3, 3]),
+            interactability_picture(_apply(T_NS, pts), I, _apply(T_NS, pts[i]), action.direction, _apply(T_NS, look.camera_poses[0][:3, 3]),
                                     out / "interactability.png", f"I0 of {gt.category} ({n_hot} points above T_a)")
         q_before = world.joint_positions(exe.context)
         o = execute(exe, world, action, c0, say, f"action {len(actions) + 1} (I = {action.score:.2f}, {n_hot} hot points)")

@@ -22,6 +22,7 @@ from drake_recon.pictures import completion_picture, interactability_picture, se
 from perception.action_selection import best_candidate, hot_count, should_stop
 from perception.cloud_update import Cloud, masked_exterior, opened_amount, part_cloud, update_static
 from perception.completion_net import CompletionNet
+from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
 from perception.meshing import DEFAULT_MESHER, mesh_cloud
 from perception.sampling import farthest_point_indices
@@ -151,6 +152,7 @@ class Loop:
         self.c0, self.T_NS, self.loop, self.config, self.rng, self.out, self.say, self.clock = \
             c0, T_NS, loop, config, rng, out, say, clock
         self.moving = {p.name: k for k, p in enumerate(gt.parts) if p.joint is not None}
+        self.T_IS = scan_frame(c0.for_interaction.points)  # the interaction network's input in its own scan's box, as it learned
 
     def to_norm(self, p: np.ndarray) -> np.ndarray:
         return np.asarray(p, float) @ self.T_NS[:3, :3].T + self.T_NS[:3, 3]
@@ -203,7 +205,7 @@ class Loop:
         cloud = state.exterior
         idx = farthest_point_indices(cloud.points, PAPER.n_points, self.rng)
         pts, nrm = cloud.points[idx], cloud.normals[idx]
-        I, D = self.perception.interactability(self.to_norm(pts), nrm)
+        I, D = self.perception.interactability(pts @ self.T_IS[:3, :3].T + self.T_IS[:3, 3], nrm)
         failed = [np.asarray(p) for p in state.failed]
         n_hot = hot_count(pts, I, failed, self.loop.selection)
         eye = self.to_norm(self.c0.camera_poses[0][:3, 3])

@@ -46,11 +46,11 @@ def object_states(category: str, seed: int, config: InteractionDataConfig) -> di
     """All labelled states of one generated object, stacked (deterministic in category and seed)."""
     rng = np.random.default_rng([CATEGORIES.index(category), seed, 7])
     with generated(category, seed) as (tmp, gt, world, scanner):
-        c0 = scanner.scan(world.diagram.CreateDefaultContext(), rng)
+        c0 = scanner.scan(world.diagram.CreateDefaultContext(), rng).for_interaction
         T_NS = scan_frame(c0.points)
         labeller = Where2ActLabeller(tmp) if config.where2act_pulls else None
         out = {key: [] for key in ("xyz", "normals", "part_ids", "dirs", "scores", "w2a_idx", "w2a_dirs", "w2a_success")}
-        for pts, nrm, ids, dirs, scores in labelled_states(c0.for_interaction, gt, world, scanner, rng, config):
+        for pts, nrm, ids, dirs, scores in labelled_states(c0, gt, world, scanner, rng, config):
             out["xyz"].append((pts @ T_NS[:3, :3].T + T_NS[:3, 3]).astype(np.float32))
             out["normals"].append(nrm.astype(np.float32))
             out["part_ids"].append(ids.astype(np.int8))

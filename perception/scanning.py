@@ -266,17 +266,19 @@ class Scanner:
     def scan(self, context, rng: np.random.Generator, n_points: int | None = None) -> Scan:
         c = self.config
         n_points = n_points or c.n_points
-        first = self.render(context, self.front_view(), rng)
-        if len(first.points) < MIN_POINTS:
+        look = self.render(context, self.front_view(), rng)
+        if len(look.points) < MIN_POINTS:
             raise InputError("empty scan: the front view sees no object (is it placed in front of the robot?)")
-        X_near = self.nearer_front_view(first.points, first.X_WC)
-        look, first = first, (first if X_near is None else self.render(context, X_near, rng))
-        side = [self.render(context, X, rng) for X in self.side_views(first.points, first.X_WC)]
-        return self.fused_rest_scan(context, look, first, side, rng, n_points)
+        X_near = self.nearer_front_view(look.points, look.X_WC)
+        front = look if X_near is None else self.render(context, X_near, rng)
+        side = [self.render(context, X, rng) for X in self.side_views(look.points, look.X_WC)]
+        return self.fused_rest_scan(context, look, front, side, rng, n_points)
 
     def fused_rest_scan(self, context, look: View, front: View, side: list[View], rng: np.random.Generator,
                         n_points: int | None = None) -> Scan:
-        """The rest scan from its registered views, with its ``first_look`` where the ``front`` view is not the ``look``."""
+        """The rest scan from its registered views, with its ``first_look`` where the ``front`` view is not the ``look``.
+        The side views are planned from the look either way, so the first look's scan is the one the robot takes
+        without a nearer view (planned from the nearer view's tighter box, they stood nearer: other interaction maps)."""
         scan = self.fuse(context, [front, *side], rng, n_points)
         if front is not look:
             scan.first_look = self.fuse(context, [look, *side], rng, n_points)

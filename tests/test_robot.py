@@ -230,3 +230,6 @@ def test_the_robots_near_front_view_is_localised_on_its_first_look(object_dirs):
     scan = exe.scan_object()
     assert np.linalg.norm(scan.camera_poses[0][:2, 3] - start[:2]) > 1.0
     assert scan.view_errors_mm.max() < 8.0
+    # The interaction network's scan is the first look, taken where the robot started, with the same side views.
+    assert np.linalg.norm(scan.for_interaction.camera_poses[0][:3, 3] - start) < 0.1  # the head turned toward the object
+    np.testing.assert_allclose(scan.for_interaction.camera_poses[1:], scan.camera_poses[1:])

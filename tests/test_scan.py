@@ -163,7 +163,7 @@ def test_a_views_registration_error_is_measured_through_its_noise(scanner_of):
 
 
 @pytest.mark.parametrize("category, nearer", [("microwave", True), ("refrigerator", False)])
-def test_the_near_front_view_stands_as_near_as_the_box_allows_and_no_farther_than_the_first_look(object_dirs, category, nearer):
+def test_the_near_front_view_stands_as_near_as_the_box_allows_and_no_farther_than_the_first_look(object_dirs, tmp_path, category, nearer):
     scenario = Scenario(object_dir=str(object_dirs(category, 0)))
     scenario.scan.near_front_view = True
     scanner = Scanner(build_world(scenario))
@@ -172,9 +172,19 @@ def test_the_near_front_view_stands_as_near_as_the_box_allows_and_no_farther_tha
     X = scanner.nearer_front_view(look.points, look.X_WC)
     assert (X is not None) == nearer  # a fridge's box asks for more than the 2.6 m the robot starts at
     if not nearer:
+        scan = scanner.scan(context, np.random.default_rng(1))
+        assert scan.first_look is None and scan.for_interaction is scan
         return
     assert np.linalg.norm(X[:2, 3] - look.X_WC[:2, 3]) > 1.0  # a microwave's: 1.4 m nearer, 1.2 m from its centre
     noise = lambda view: np.linalg.norm(view.points - view.clean, axis=1).mean()
     assert noise(scanner.render(context, X, np.random.default_rng(0))) < 0.35 * noise(look)  # mean 1.2 mm against 4.8 (sigma ~ z^2)
     scan = scanner.scan(context, np.random.default_rng(1))
     np.testing.assert_allclose(scan.camera_poses[0][:3, 3], X[:3, 3], atol=0.03)  # the scan's front view is the near one
+    # The interaction network's scan: the first look with the same side views.
+    assert scan.for_interaction is scan.first_look
+    np.testing.assert_allclose(scan.first_look.camera_poses[0], look.X_WC)
+    np.testing.assert_allclose(scan.first_look.camera_poses[1:], scan.camera_poses[1:])
+    scan.save(tmp_path)
+    back = Scan.load(tmp_path / "scan.npz")
+    np.testing.assert_array_equal(back.first_look.points, scan.first_look.points)
+    assert back.first_look.first_look is None
