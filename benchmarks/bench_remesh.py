@@ -23,13 +23,14 @@ from drake_recon.reconstruct_job import run_truth
 from perception.meshing import DEFAULT_MESHER, MESHERS, mesh_cloud
 
 
-def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, np.ndarray, int]]:
-    """(name, completed cloud in the world frame, true part) of the body and every reconstructed part."""
+def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, np.ndarray, int, bool]]:
+    """(name, completed cloud in the world frame, true part, a panel: revolute) of the body and every reconstructed part."""
     names = [p.name for p in gt.parts]
     body = gt.body_index
-    out = [("body", np.load(run / "body" / "body.npz")["completed"], body)]
+    out = [("body", np.load(run / "body" / "body.npz")["completed"], body, False)]
     for part in report["parts"]:
-        out.append((part["name"], np.load(saved_part(run, part["name"], ".npz"))["completed"], names.index(part["true_part"])))
+        out.append((part["name"], np.load(saved_part(run, part["name"], ".npz"))["completed"], names.index(part["true_part"]),
+                    part["fitted"]["type"] == "revolute"))
     return out
 
 
@@ -39,10 +40,10 @@ def score(run: Path, report: dict, meshers: list[str]) -> dict:
     out = {}
     for mesher in meshers:
         meshes, errors = [], []
-        for k, (_, completed, part) in enumerate(items):
+        for k, (_, completed, part, panel) in enumerate(items):
             truth.rng = np.random.default_rng(k)  # the same truth draws for every mesher
             try:
-                meshes.append(mesh_cloud(completed, mesher))
+                meshes.append(mesh_cloud(completed, mesher, panel=panel))
             except InputError:  # that mesher made nothing of this cloud: it scores as missing
                 continue
             errors.append(truth.surface_errors(part, None, meshes[-1])["E_recon_cd"])

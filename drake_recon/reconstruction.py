@@ -309,7 +309,7 @@ class Loop:
         self.clock("completion", t0)
         t0 = time.perf_counter()
         self.say(f"iter {k} | meshing | {name} ({self.config.mesher})")
-        mesh = mesh_cloud(completed, self.config.mesher)
+        mesh = mesh_cloud(completed, self.config.mesher, panel=fit.type == "revolute")
         self.clock("meshing", t0)
         model = PartModel(name, fit, merged, completed, how, mesh, part if part >= 0 else None)
         model.save(iter_dir)

@@ -25,6 +25,11 @@ DEFAULT_MESHER = "undc"
 NORMAL_KNN = 20
 POISSON_DEPTH = 8  # a 256^3 octree over the part: finer than the completion's point spacing
 POISSON_TRIM = 0.05  # share of lowest-density vertices removed (Poisson closes open parts with a balloon)
+# UNDC's grid for a panel (a door, a lid: a revolute part), finer than its default 56 cells: a thin door's two faces,
+# 2-3 cm apart, then fall in separate cells. Re-meshing bench_full40's clouds (README, stop 39), a microwave door's
+# inner face went from 0.30 covered to 0.93 and the mean interior coverage from 0.764 to 0.807 at an equal E_recon;
+# the drawers, boxes whose faces stand far apart, lost coverage on finer grids (0.98 -> 0.90 at 72) and keep 56.
+PANEL_RESOLUTION = 72
 
 
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
@@ -34,15 +39,16 @@ def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
     return pcd
 
 
-def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: Path = UNDC_WEIGHTS) -> trimesh.Trimesh:
-    """A triangle mesh through ``points`` (N, 3); an error names what went wrong instead of an empty mesh."""
+def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: Path = UNDC_WEIGHTS, panel: bool = False) -> trimesh.Trimesh:
+    """A triangle mesh through ``points`` (N, 3); an error names what went wrong instead of an empty mesh.
+    ``panel``: the cloud is a revolute part's (a door, a lid), which UNDC meshes on its finer PANEL_RESOLUTION grid."""
     if mesher not in MESHERS:
         raise InputError(f"unknown mesher {mesher!r}; use one of {', '.join(MESHERS)}")
     points = np.asarray(points, float)
     if len(points) < 16:
         raise InputError(f"{len(points)} points are too few to mesh")
     if mesher == "undc":
-        out = UNDCNet.load(undc_weights).mesh(points)
+        out = UNDCNet.load(undc_weights).mesh(points, PANEL_RESOLUTION if panel else None)
         if len(out.faces) == 0:
             raise InputError(f"undc found no surface in {len(points)} points")
         return out

@@ -170,11 +170,12 @@ class UNDCNet(nn.Module):
         return self.edge_head(f), torch.sigmoid(self.vertex_head(f))
 
     @torch.no_grad()
-    def mesh(self, points: np.ndarray) -> trimesh.Trimesh:
-        """The surface through a cloud (N, 3), in the cloud's own frame and units."""
+    def mesh(self, points: np.ndarray, resolution: int | None = None) -> trimesh.Trimesh:
+        """The surface through a cloud (N, 3), in the cloud's own frame and units, on a grid of ``resolution``
+        cells along its longest side (the config's ``mesh_resolution`` by default)."""
         self.eval()
         points = np.asarray(points, float)
-        grid = Grid.around(points, self.config.mesh_resolution)
+        grid = Grid.around(points, resolution or self.config.mesh_resolution)
         features = vertex_features(points, grid, self.config)
         logits, local = self(torch.from_numpy(features)[None])
         edges = (logits[0].numpy() > self.config.edge_logit) & edge_band(features, self.config)
