@@ -1,8 +1,11 @@
 """The UNDC mesher: its truth, its dual contouring, the shipped weights, its trainer."""
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer
@@ -11,6 +14,7 @@ from perception.meshing_net import Grid, UNDCConfig, UNDCNet, dual_contour, edge
 from perception.train_meshing import CloudNoise, MeshingTrainConfig, noisy_cloud, object_parts, thin_kept, train
 
 TEST_SEED = 5  # a held-out (test-split) object
+FIXTURES = Path(__file__).parent / "fixtures"
 
 
 def _door():
@@ -66,3 +70,16 @@ def test_meshing_training_writes_weights_and_card(tmp_path):
     assert out.is_file() and out.with_suffix(".md").is_file() and out.with_suffix(".csv").is_file()
     assert np.isfinite(card["metrics"]["ball_pivoting_cd"])
     assert isinstance(UNDCNet.load(out).mesh(surface_samples(_door().mesh, 4096)), trimesh.Trimesh)  # four steps may find no surface yet
+
+
+def test_a_doors_completed_cloud_meshed_as_a_panel_keeps_its_inner_face():
+    # Microwave 0's door as the loop completed it (bench_full40), and its true inner face: on UNDC's default
+    # grid the door's two faces, 2-3 cm apart, shared cells and the inner one was lost (0.31 covered).
+    f = np.load(FIXTURES / "microwave0_door_completed.npz")
+    cloud, inner, radius = f["completed_0p1mm"] / 1e4, f["inner_0p1mm"] / 1e4, float(f["radius_m"])
+
+    def covered(mesh):
+        return np.mean(cKDTree(surface_samples(mesh, 200_000)).query(inner)[0] < radius)
+
+    assert covered(mesh_cloud(cloud, panel=True)) > 0.85  # 0.93
+    assert covered(mesh_cloud(cloud)) < 0.5
