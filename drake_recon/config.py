@@ -62,9 +62,8 @@ class ScanConfig:
     first_view_height: float = 1.1  # m; about the Fetch head with the torso half up
     side_view_azimuth_deg: float = 45.0  # the two side views, either side of the front
     view_margin: float = 1.35  # the front and side views' distance: the estimated box fills 1/margin of the view
-    # The front view taken as near as view_margin allows, after a first look from where the robot stands. Off until the
-    # interaction network stops the loop right on such scans: untrained on them it pulled a microwave's control panel
-    # 7 times, fine-tuned on them the ovens' bodies (README, stop 38).
+    # The front view taken as near as view_margin allows, after a first look from where the robot stands (the
+    # interaction network still takes the look's scan). Off: on the full bench it lost more than it gained (README, stop 39).
     near_front_view: bool = False
     normal_knn: int = 24
     n_points: int = 8192  # fixed count after farthest-point sampling
