@@ -497,23 +497,23 @@ class Executive:
         if look:
             self.look_at(self.world.X_WO[:3, 3] + np.array([0.0, 0.0, 0.6]))
             self.settle(0.6)
-        look = self.capture()
-        if len(look.points) < 200:
+        first_look = self.capture()
+        if len(first_look.points) < 200:
             raise InputError("empty scan: the head camera sees no object from where the robot stands")
-        center = (look.points.min(0) + look.points.max(0)) / 2
-        front = look
-        X_near = self.scanner.nearer_front_view(look.points, look.X_WC)
-        # A scan of an opened state stands where C0's front view stood: its box, grown by the open part, asks for no nearer one.
+        center = (first_look.points.min(0) + first_look.points.max(0)) / 2
+        front = first_look
+        X_near = self.scanner.nearer_front_view(first_look.points, first_look.X_WC)
+        # A scan of an opened state stands where C0's front view stood, and takes no nearer one.
         if c0 is None and X_near is not None and self.drive_to_view(X_near[:3, 3], center):
             near = self.capture()  # seen through the odometry's drift (C0's views 23 mm off on a microwave): localised on the look
-            front = _moved_view(near, self.correct_belief(near.points, look.points))
+            front = _moved_view(near, self.correct_belief(near.points, first_look.points))
         side = []
-        for X in self.scanner.side_views(look.points, look.X_WC):  # as without the nearer view (``fused_rest_scan``)
+        for X in self.scanner.side_views(first_look.points, first_look.X_WC):  # as without the nearer view (``fused_rest_scan``)
             if self.drive_to_view(X[:3, 3], center):  # fuse the views the robot could take
                 side.append(self.capture())
         side = [_moved_view(v, register(v.points, front.points)) for v in side]
         if c0 is None:
-            return self.scanner.fused_rest_scan(self.context, look, front, side, self.rng, n_points)
+            return self.scanner.fused_rest_scan(self.context, first_look, front, side, self.rng, n_points)
         return self.scanner.fuse(self.context, self.registered_to(c0, moved, [front, *side]), self.rng, n_points)
 
     def registered_to(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None, views: list[View]) -> list[View]:
