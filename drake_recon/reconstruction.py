@@ -16,7 +16,7 @@ import trimesh
 from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
 from drake_recon.evaluation import Truth
-from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _drop_near, _jsonable, execute, oracle_actions
+from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _apply, _drop_near, _jsonable, execute, oracle_actions
 from drake_recon.metrics import mean_iou, n_executed, segmentation_accuracy
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
 from perception.action_selection import best_candidate, hot_count, should_stop
@@ -205,7 +205,7 @@ class Loop:
         cloud = state.exterior
         idx = farthest_point_indices(cloud.points, PAPER.n_points, self.rng)
         pts, nrm = cloud.points[idx], cloud.normals[idx]
-        I, D = self.perception.interactability(pts @ self.T_IS[:3, :3].T + self.T_IS[:3, 3], nrm)
+        I, D = self.perception.interactability(_apply(self.T_IS, pts), nrm)
         failed = [np.asarray(p) for p in state.failed]
         n_hot = hot_count(pts, I, failed, self.loop.selection)
         eye = self.to_norm(self.c0.camera_poses[0][:3, 3])

@@ -502,9 +502,9 @@ class Executive:
             raise InputError("empty scan: the head camera sees no object from where the robot stands")
         center = (first_look.points.min(0) + first_look.points.max(0)) / 2
         front = first_look
-        X_near = self.scanner.nearer_front_view(first_look.points, first_look.X_WC)
         # A scan of an opened state stands where C0's front view stood, and takes no nearer one.
-        if c0 is None and X_near is not None and self.drive_to_view(X_near[:3, 3], center):
+        X_near = self.scanner.nearer_front_view(first_look.points, first_look.X_WC) if c0 is None else None
+        if X_near is not None and self.drive_to_view(X_near[:3, 3], center):
             near = self.capture()  # seen through the odometry's drift (C0's views 23 mm off on a microwave): localised on the look
             front = _moved_view(near, self.correct_belief(near.points, first_look.points))
         side = []
