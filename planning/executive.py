@@ -788,7 +788,10 @@ class Executive:
             if progress > best + c.stall_m:
                 best, t_best = progress, self.now()
             elif self.now() - t_best > c.stall_s:
-                return f"the part stopped moving {progress:.2f} m along the planned opening"
+                # Within the lead of the chunk's end the cup has come as near as compliance at the arm's limits
+                # lets it: the chunk counts as done and the next is planned from there (a trash can's lid held
+                # at 51 degrees, 1.5 cm short, fell shut when let go; planned on, it went past vertical and stayed).
+                return "" if progress >= s[-1] - c.lead else f"the part stopped moving {progress:.2f} m along the planned opening"
             if progress >= s[-1] - 0.01:
                 return ""
             if self.now() - t0 > c.time_limit:
