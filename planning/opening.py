@@ -31,7 +31,7 @@ class OpeningConfig:
     step_m: float = 0.015  # ... along a line
     speed: float = 0.08  # m/s of the tracked reference along the path
     lead: float = 0.05  # m the reference runs ahead of the cup's progress
-    stall_s: float = 1.5  # no progress for this long: the part reached its limit
+    stall_s: float = 1.5  # no progress for this long: the part reached its limit (within ``lead`` of a chunk's end: the chunk is done)
     stall_m: float = 0.01  # progress below this over stall_s counts as none
     time_limit: float = 25.0  # s of simulated tracking
     hold_s: float = 0.8  # s the cup holds still at the end, so the part comes to rest before it is let go
