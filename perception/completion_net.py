@@ -33,6 +33,12 @@ SLAB = 0.01  # normalised units; the thickness given to a flat cloud
 # 4,096 points over its outer and inner faces lie a median 0.02-0.03 apart, more than the mesher's cell (bench_full39's
 # 14 bodies re-completed: the body's interior coverage 0.70 -> 0.74, its E_recon CD 2.00 -> 1.98; README, stop 38).
 BODY_DRAWS = 4
+# No camera sees a body's underside, and the network blurs its bottom plate over both faces, 1-2 cm above the
+# support: a copy of the completed body's points within SUPPORT_BAND of its support (the plane at the
+# SUPPORT_PERCENTILE of its scanned heights: the floor, or a microwave's counter) is laid on that plane. On
+# bench_full46's 14 bodies re-meshed: the bodies' interior coverage 0.73 -> 0.77 at an equal E_recon (bands of
+# 0.02 and 0.04 no better; the 1st and 2nd percentiles, which lie above the floor, worse; README, stop 41).
+SUPPORT_BAND, SUPPORT_PERCENTILE = 0.03, 0.1
 # A moving part's network point lying this many of the completion's own spacings behind the nearest scanned point
 # of each of two opposite faces (within MATERIAL_REACH spacings) is inside the part's material: the network fills a
 # door's 2-3 cm between its scanned outer and inner faces (bench_full30's clouds), and UNDC then keeps one face or the
@@ -205,11 +211,20 @@ def complete_part(net: CompletionNet, partial: np.ndarray, motion: np.ndarray, r
     completed = np.concatenate([frame.back(net.complete(frame.to(partial[farthest_point_indices(partial, net.config.n_input, rng)]), m))
                                 for _ in range(draws)])
     if not np.any(motion):
-        return completed, f"completed by the network ({draws} draws of the input)"
+        return with_underside(completed, partial), f"completed by the network ({draws} draws of the input), its underside on the support"
     if normals is None:
         return completed, "completed by the network"
     inside = inside_material(partial, np.asarray(normals, float), completed)
     return completed[~inside], f"completed by the network; {inside.sum()} points between two opposite scanned faces left out"
+
+
+def with_underside(completed: np.ndarray, partial: np.ndarray) -> np.ndarray:
+    """A static body's ``completed`` cloud (z up) with its lowest SUPPORT_BAND copied onto its support, the plane
+    at the SUPPORT_PERCENTILE of the scanned ``partial`` cloud's heights."""
+    z = np.percentile(partial[:, 2], SUPPORT_PERCENTILE)
+    underside = completed[completed[:, 2] < z + SUPPORT_BAND].copy()
+    underside[:, 2] = z
+    return np.concatenate([completed, underside])
 
 
 def inside_material(partial: np.ndarray, normals: np.ndarray, completed: np.ndarray) -> np.ndarray:

@@ -9,7 +9,8 @@ from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer, emd
 from perception.completion_data import CompletionDataConfig, moving_partial, object_surfaces, static_partial
-from perception.completion_net import BODY_DRAWS, CompletionNet, PartFrame, complete_part, inside_material
+from perception.completion_net import (BODY_DRAWS, SUPPORT_BAND, CompletionNet, PartFrame, complete_part, inside_material,
+                                      with_underside)
 from perception.meshing import MESHERS, mesh_cloud, surface_samples
 from perception.segmentation_data import SegmentationDataConfig, object_pairs
 from perception.train_completion import CompletionSample, CompletionTrainConfig, loss_of, train
@@ -69,10 +70,24 @@ def test_training_steps_reduce_the_loss_on_one_part(storage):
     assert len(carved) == 4096 and "; 0 points between two opposite scanned faces left out" in how  # normals one way: one face
     body = complete_part(net, partial, np.zeros(7), np.random.default_rng(0), np.tile([0.0, 0.0, 1.0], (len(partial), 1)))
     # The static body keeps the network's cloud whole, and has it from BODY_DRAWS draws of its input: as many
-    # different outputs, not one repeated.
-    assert body[1] == f"completed by the network ({BODY_DRAWS} draws of the input)" and body[0].shape == (BODY_DRAWS * 4096, 3)
+    # different outputs, not one repeated; its underside's copy comes after them.
+    assert body[1] == f"completed by the network ({BODY_DRAWS} draws of the input), its underside on the support"
+    assert len(body[0]) >= BODY_DRAWS * 4096
     one, other = body[0][:4096], body[0][4096:8192]
     assert cKDTree(one).query(other)[0].mean() > 1e-4
+
+
+def test_a_bodys_lowest_band_is_copied_onto_the_plane_of_its_lowest_scanned_points():
+    rng = np.random.default_rng(0)
+    # A box on the floor: scanned on its sides down to the floor, its completion's bottom plate blurred 1-2 cm above it.
+    sides = np.column_stack([rng.random(2000), np.zeros(2000), rng.random(2000) * 0.5])
+    plate = np.column_stack([rng.random((500, 2)), rng.uniform(0.01, 0.02, 500)])
+    above = np.column_stack([rng.random((1500, 2)), rng.uniform(SUPPORT_BAND + 0.01, 0.5, 1500)])
+    out = with_underside(np.vstack([plate, above]), sides)
+    assert np.array_equal(out[:2000], np.vstack([plate, above]))  # the network's points stay as they were
+    underside = out[2000:]
+    assert len(underside) == 500 and np.allclose(underside[:, :2], plate[:, :2])  # the band, and nothing above it
+    assert np.abs(underside[:, 2]).max() < 0.005  # on the floor the scan reaches
 
 
 def test_what_lies_between_a_panels_two_scanned_faces_is_inside_it_and_what_lies_behind_one_face_is_not():
