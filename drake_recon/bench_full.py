@@ -22,8 +22,11 @@ from drake_recon.errors import InputError
 from drake_recon.objects.categories import CATEGORIES, seeds_of
 
 KEYS = ("A_action", "mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end", "E_comp_cd", "E_comp_emd", "E_recon_cd", "E_recon_emd",
-        "cd_floor", "emd_floor", "E_mo_dir", "E_mo_pos", "E_range_deg", "E_range", "interior_coverage", "twin_cd", "registration_mm",
-        "n_parts_true", "n_parts_found")
+        "cd_floor", "emd_floor", "E_mo_dir", "E_mo_pos", "E_range_deg", "E_range", "interior_coverage", "interior_coverage_revealable",
+        "interior_coverage_sealed", "interior_revealable_share", "twin_cd", "registration_mm", "n_parts_true", "n_parts_found")
+# The exterior-only run's figures, by the names the bench gives them.
+BASELINE = {k: "exterior_only_" + k.removeprefix("interior_") for k in ("interior_coverage", "interior_coverage_revealable",
+                                                                          "interior_coverage_sealed")}
 # Table 1 of the paper (average over its 7 categories) and the targets.
 PAPER = {"A_action": "0.41", "mIoU_start": "0.957", "mIoU_end": "0.963", "A_seg_start": "0.989", "A_seg_end": "0.990",
          "E_comp_cd": "0.254", "E_comp_emd": "1.583", "E_recon_cd": "0.448", "E_recon_emd": "0.999", "E_mo_dir": "2.00",
@@ -55,7 +58,8 @@ def run_one(job: FullJob) -> tuple[FullJob, dict]:
                          resume=(out / "c0").is_dir(), quiet=True, config=ReconstructConfig(replay=False))
     row = {k: report[k] for k in KEYS} | {"wall_s": report["timing"]["total_s"], "stop_reason": report["stop_reason"]}
     if not job.oracle:
-        row["exterior_only_coverage"] = exterior_only(out)["interior_coverage"]
+        baseline = exterior_only(out)
+        row |= {name: baseline[k] for k, name in BASELINE.items()}
     return job, row
 
 
@@ -108,7 +112,7 @@ def bench_full(split: str, per_category: int, work: Path, out: Path, ray: str | 
     oracle = [r for r in rows if r["mode"] == "oracle"]
     figures = _average(network, KEYS + ("wall_s",))
     figures["oracle"] = _average(oracle, KEYS + ("wall_s",))
-    figures["exterior_only"] = _average(network, ("exterior_only_coverage",))
+    figures["exterior_only"] = _average(network, tuple(BASELINE.values()))
     figures["runs"] = rows
     with open(out / "full.csv", "w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
@@ -116,7 +120,7 @@ def bench_full(split: str, per_category: int, work: Path, out: Path, ray: str | 
         writer.writerows(rows)
     table = [(f"{k} (networks / oracle)", f"{figures[k]:.3f} / {figures['oracle'][k]:.3f}", PAPER.get(k, "-"), TARGET.get(k, ""))
              for k in KEYS + ("wall_s",)]
-    table.append(("interior_coverage, exterior-only baseline", f"{figures['exterior_only']['exterior_only_coverage']:.3f}", "-", ""))
+    table += [(f"{k}, exterior-only baseline", f"{figures['exterior_only'][name]:.3f}", "-", "") for k, name in BASELINE.items()]
     table += [(f"{c}: A_action / mIoU_end / E_recon_cd / coverage", f"{v['A_action']:.2f} / {v['mIoU_end']:.3f} / {v['E_recon_cd']:.2f} / "
                f"{v['interior_coverage']:.2f}", "-", "") for c, v in figures["per_category"].items()]
     return figures, table

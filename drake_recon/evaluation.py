@@ -38,12 +38,22 @@ class Truth:
         for part, X_WL in zip(gt.parts, poses):
             mesh = trimesh.util.concatenate([trimesh.load(f"{object_dir}/{m}", force="mesh") for m in part.meshes])
             self.meshes.append(mesh.apply_transform(X_WL))
-        self.surfaces, interior = [], []
+        self.surfaces, normals, interior = [], [], []
         for k, mesh in enumerate(self.meshes):
             points, faces = trimesh.sample.sample_surface(mesh, SURFACE_POINTS, seed=int(self.rng.integers(2**31)))
             self.surfaces.append(np.asarray(points))
-            interior.append(scanner.interior_flags(context, points, np.full(len(points), k), mesh.face_normals[faces]))
+            normals.append(mesh.face_normals[faces])
+            interior.append(scanner.interior_flags(context, points, np.full(len(points), k), normals[-1]))
         self.interior = interior  # per part: which surface samples no camera sees at rest
+        # Per part, which of its interior samples the dome sees once one part stands open to its limit (with the part
+        # it lies behind); the rest are sealed: no opening shows them (an underside, a closed compartment's inside).
+        self.revealable = [np.zeros(int(f.sum()), bool) for f in interior]
+        for part in gt.moving_parts:
+            opened = scanner.world.diagram.CreateDefaultContext()
+            scanner.world.set_open_fractions(opened, {part.name: 1.0} | ({part.behind: 1.0} if part.behind else {}))
+            dome = scanner.dome_visibility(opened)
+            for k, f in enumerate(interior):
+                self.revealable[k] |= ~scanner.interior_flags(context, self.surfaces[k][f], np.full(int(f.sum()), k), normals[k][f], dome)
         self._labelled: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []  # points, part ids, interior flags per scan
         self._tree = self._all = None  # built on the first lookup after a scan is added
 
@@ -81,8 +91,14 @@ class Truth:
 
     def interior_coverage(self, meshes: list[trimesh.Trimesh]) -> float:
         """Share of the true interior samples within COVERAGE_RADIUS of the reconstructed meshes."""
-        covered = self.interior_covered(meshes)
-        return float(np.mean(np.concatenate(covered))) if any(len(c) for c in covered) else float("nan")
+        return self.coverage_figures(meshes)["interior_coverage"]
+
+    def coverage_figures(self, meshes: list[trimesh.Trimesh]) -> dict:
+        """Interior coverage, and its two shares: of the interior an opening reveals, and of the sealed rest."""
+        covered = np.concatenate(self.interior_covered(meshes))
+        revealable = np.concatenate(self.revealable)
+        return {"interior_coverage": _share(covered), "interior_coverage_revealable": _share(covered[revealable]),
+                "interior_coverage_sealed": _share(covered[~revealable]), "interior_revealable_share": _share(revealable)}
 
     def interior_covered(self, meshes: list[trimesh.Trimesh]) -> list[np.ndarray]:
         """Per part, which of its interior samples (``surfaces[k][interior[k]]``) lie within COVERAGE_RADIUS of the meshes."""
@@ -94,3 +110,7 @@ class Truth:
                                           for k, m in enumerate(meshes)]))
         tree = cKDTree(recon)
         return [np.isfinite(tree.query(self.norm(s[f]), distance_upper_bound=COVERAGE_RADIUS)[0]) for s, f in zip(self.surfaces, self.interior)]
+
+
+def _share(flags: np.ndarray) -> float:
+    return float(np.mean(flags)) if len(flags) else float("nan")

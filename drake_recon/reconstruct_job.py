@@ -154,7 +154,7 @@ def exterior_only(run: Path) -> dict:
     completed_n, how = complete_part(CompletionNet.load(ModelFiles().completion), c0.points @ T_NS[:3, :3].T + T_NS[:3, 3],
                                      np.zeros(7, np.float32), np.random.default_rng(0))
     mesh = mesh_cloud(completed_n @ Ti[:3, :3].T + Ti[:3, 3])
-    return {"interior_coverage": truth.interior_coverage([mesh]), "completion": how}
+    return truth.coverage_figures([mesh]) | {"completion": how}
 
 
 def demo(out: Path) -> dict:
@@ -263,7 +263,8 @@ def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartMod
         # Motion range error (DESIGN.md section 5) of the amount the part stood open in C1: degrees, x1e2 normalised.
         "E_range_deg": _mean([np.degrees(r["range_error"]) for r in state.iterations if _opened_by(r, "revolute")]),
         "E_range": _mean([r["range_error"] * gt.scale_norm * 1e2 for r in state.iterations if _opened_by(r, "prismatic")]),
-        "interior_coverage": truth.interior_coverage([p.mesh for p in state.parts] + [body.mesh]),
+        # interior_coverage, and apart: of the interior an opening reveals (interior_coverage_revealable) and of the sealed rest.
+        **truth.coverage_figures([p.mesh for p in state.parts] + [body.mesh]),
         # Evaluation: how far the views of the opened states sat from the truth once registered to C0.
         "registration_mm": _mean([e for r in state.iterations for e in r.get("registration_error_mm", [])]),
         "twin_cd": twin_check["twin_cd"],

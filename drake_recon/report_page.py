@@ -16,7 +16,10 @@ FIGURES = [("A_action", "A_action", "0.41"), ("mIoU_start", "mIoU start", "0.957
            ("E_mo_dir", "E_mo dir (x1e2)", "2.00"), ("E_mo_pos", "E_mo pos (x1e2)", "1.13"),
            ("E_range_deg", "opened angle in C1 off the truth, doors and lids (deg)", "-"),
            ("E_range", "opened length in C1 off the truth, drawers (x1e2)", "-"),
-           ("interior_coverage", "interior coverage", "-"), ("twin_cd", "twin CD, re-simulated (x1e3)", "-"),
+           ("interior_coverage", "interior coverage", "-"),
+           ("interior_coverage_revealable", "interior coverage, of what an opening reveals", "-"),
+           ("interior_coverage_sealed", "interior coverage, of the sealed rest (undersides, closed compartments)", "-"),
+           ("interior_revealable_share", "share of the interior an opening reveals", "-"), ("twin_cd", "twin CD, re-simulated (x1e3)", "-"),
            ("registration_mm", "opened-state views off the truth after registration (mm)", "-")]
 STAGES = ("interactability.png", "segmentation.png", "completion.png", "mesh_error.png")
 

@@ -323,28 +323,33 @@ class Scanner:
         return views
 
     def prepare_ground_truth(self) -> list[tuple[cKDTree, np.ndarray] | None]:
-        """Per part, rest-visible surface points in the part's link frame (a KD-tree) and the unit
-        direction from each toward the dome camera that saw it (built once)."""
+        """What the dome sees with every part closed (built once; see ``dome_visibility``)."""
         if self._dome is None:
-            context = self.world.diagram.CreateDefaultContext()  # every joint at 0: all parts closed
-            poses = self.world.link_poses(context)
-            per_part: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in poses]
-            for X in self.dome_views():
-                view = self.render(context, X, rng=None)
-                for k in np.unique(view.part_ids):
-                    X_LW = np.linalg.inv(poses[k])
-                    p = view.clean[view.part_ids == k]
-                    toward = X[:3, 3] - p
-                    toward /= np.linalg.norm(toward, axis=1, keepdims=True)
-                    per_part[k].append((p @ X_LW[:3, :3].T + X_LW[:3, 3], toward @ X_LW[:3, :3].T))
-            self._dome = [(cKDTree(np.concatenate([a for a, _ in v])), np.concatenate([b for _, b in v] + [np.zeros((1, 3))]))
-                          if v else None for v in per_part]
+            self._dome = self.dome_visibility(self.world.diagram.CreateDefaultContext())  # every joint at 0
         return self._dome
 
-    def interior_flags(self, context, clean_points: np.ndarray, part_ids: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    def dome_visibility(self, context) -> list[tuple[cKDTree, np.ndarray] | None]:
+        """Per part, the surface points the dome cameras see with the object posed as in ``context``, in the
+        part's link frame (a KD-tree), and the unit direction from each toward the camera that saw it."""
+        poses = self.world.link_poses(context)
+        per_part: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in poses]
+        for X in self.dome_views():
+            view = self.render(context, X, rng=None)
+            for k in np.unique(view.part_ids):
+                X_LW = np.linalg.inv(poses[k])
+                p = view.clean[view.part_ids == k]
+                toward = X[:3, 3] - p
+                toward /= np.linalg.norm(toward, axis=1, keepdims=True)
+                per_part[k].append((p @ X_LW[:3, :3].T + X_LW[:3, 3], toward @ X_LW[:3, :3].T))
+        return [(cKDTree(np.concatenate([a for a, _ in v])), np.concatenate([b for _, b in v] + [np.zeros((1, 3))]))
+                if v else None for v in per_part]
+
+    def interior_flags(self, context, clean_points: np.ndarray, part_ids: np.ndarray, normals: np.ndarray,
+                       dome: list[tuple[cKDTree, np.ndarray] | None] | None = None) -> np.ndarray:
         """True where no dome camera sees the point's surface from the side its normal faces: the
-        inner face of a wall thinner than the tolerance is interior though its outer face is near."""
-        dome = self.prepare_ground_truth()
+        inner face of a wall thinner than the tolerance is interior though its outer face is near.
+        ``context`` poses the points; ``dome`` is what the cameras saw (``dome_visibility``; by default at rest)."""
+        dome = dome or self.prepare_ground_truth()
         poses = self.world.link_poses(context)
         flags = np.zeros(len(clean_points), bool)
         for k in np.unique(part_ids):

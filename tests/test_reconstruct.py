@@ -73,6 +73,15 @@ def test_the_true_surface_scores_its_floors_and_covers_its_interior(object_dirs,
     body = truth.gt.body_index
     body_only = truth.interior_covered([truth.meshes[body]])
     assert body_only[body].all() and all(c.mean() < 0.5 for k, c in enumerate(body_only) if k != body)
+    # Apart: the interior an opening reveals and the sealed rest. The door shows its compartment, no opening the underside.
+    figures = truth.coverage_figures(truth.meshes)
+    assert figures["interior_coverage_revealable"] == figures["interior_coverage_sealed"] == 1.0
+    assert 0.1 < figures["interior_revealable_share"] < 0.9
+    inner = truth.surfaces[body][truth.interior[body]]
+    underside = inner[:, 2] < inner[:, 2].min() + 1e-3
+    assert underside.sum() > 50 and truth.revealable[body][underside].mean() < 0.05
+    behind_door = (inner[:, 2] > 0.1) & (inner[:, 2] < 0.4)  # the compartment's walls, below the drawer
+    assert truth.revealable[body][behind_door].mean() > 0.3
 
 
 def test_a_missing_weight_file_names_its_train_command(tmp_path):
