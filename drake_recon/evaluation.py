@@ -3,7 +3,8 @@
 The loop never imports this module's answers into its decisions (the oracle mode excepted,
 which says so). ``Truth`` holds the parts' true surfaces at rest, the scans' true labels
 (looked up by point, since the loop's clouds are subsets and merges of its scans), and the
-interior samples that interior coverage is judged on. Figures follow DESIGN.md section 5
+interior samples that interior coverage is judged on, each marked revealable (a camera sees it once
+one part stands open) or sealed. Figures follow DESIGN.md section 5
 (object's normalised frame, CD x1e3, EMD x1e2, 2,048 samples).
 """
 

@@ -349,7 +349,7 @@ class Scanner:
         """True where no dome camera sees the point's surface from the side its normal faces: the
         inner face of a wall thinner than the tolerance is interior though its outer face is near.
         ``context`` poses the points; ``dome`` is what the cameras saw (``dome_visibility``; by default at rest)."""
-        dome = dome or self.prepare_ground_truth()
+        dome = self.prepare_ground_truth() if dome is None else dome
         poses = self.world.link_poses(context)
         flags = np.zeros(len(clean_points), bool)
         for k in np.unique(part_ids):
