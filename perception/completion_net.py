@@ -33,8 +33,8 @@ SLAB = 0.01  # normalised units; the thickness given to a flat cloud
 # 4,096 points over its outer and inner faces lie a median 0.02-0.03 apart, more than the mesher's cell (bench_full39's
 # 14 bodies re-completed: the body's interior coverage 0.70 -> 0.74, its E_recon CD 2.00 -> 1.98; README, stop 38).
 BODY_DRAWS = 4
-# No camera sees a body's underside, and the network blurs its bottom plate over both faces, 1-2 cm above the
-# support: a copy of the completed body's points within SUPPORT_BAND of its support (the plane at the
+# No camera sees a body's underside, and the network blurs its bottom plate over both faces, 0.01-0.03 above
+# the support: a copy of the completed body's points within SUPPORT_BAND of its support (the plane at the
 # SUPPORT_PERCENTILE of its scanned heights: the floor, or a microwave's counter) is laid on that plane. On
 # bench_full46's 14 bodies re-meshed: the bodies' interior coverage 0.73 -> 0.77 at an equal E_recon (bands of
 # 0.02 and 0.04 no better; the 1st and 2nd percentiles, which lie above the floor, worse; README, stop 41).

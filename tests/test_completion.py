@@ -79,7 +79,7 @@ def test_training_steps_reduce_the_loss_on_one_part(storage):
 
 def test_a_bodys_lowest_band_is_copied_onto_the_plane_of_its_lowest_scanned_points():
     rng = np.random.default_rng(0)
-    # A box on the floor: scanned on its sides down to the floor, its completion's bottom plate blurred 1-2 cm above it.
+    # A box on the floor: scanned on its sides down to the floor, its completion's bottom plate blurred 0.01-0.02 above it.
     sides = np.column_stack([rng.random(2000), np.zeros(2000), rng.random(2000) * 0.5])
     plate = np.column_stack([rng.random((500, 2)), rng.uniform(0.01, 0.02, 500)])
     above = np.column_stack([rng.random((1500, 2)), rng.uniform(SUPPORT_BAND + 0.01, 0.5, 1500)])
