@@ -36,7 +36,7 @@ from perception.action_selection import SelectionConfig
 from perception.cloud_update import Cloud
 from perception.completion_net import CompletionNet, complete_part
 from perception.interaction_data import scan_frame
-from perception.meshing import mesh_cloud
+from perception.meshing import as_plates, mesh_cloud
 from perception.scanning import Scan, Scanner
 from planning.executive import Executive
 from planning.motion_fit import FittedMotion
@@ -146,15 +146,15 @@ def run_truth(run: Path) -> Truth:
 
 def exterior_only(run: Path) -> dict:
     """The baseline without interaction, from a run's own C0: the whole scan completed as one body
-    (M = 0) and meshed; what a scan alone recovers of the interior."""
+    (M = 0) and meshed, its walls as plates as the body's are; what a scan alone recovers of the interior."""
     c0 = Scan.load(run / "c0" / "scan.npz")
     truth = run_truth(run)
     T_NS = scan_frame(c0.points)
     Ti = np.linalg.inv(T_NS)
     completed_n, how = complete_part(CompletionNet.load(ModelFiles().completion), c0.points @ T_NS[:3, :3].T + T_NS[:3, 3],
                                      np.zeros(7, np.float32), np.random.default_rng(0))
-    mesh = mesh_cloud(completed_n @ Ti[:3, :3].T + Ti[:3, 3])
-    return truth.coverage_figures([mesh]) | {"completion": how}
+    mesh, plates = as_plates(mesh_cloud(completed_n @ Ti[:3, :3].T + Ti[:3, 3]), c0.points, c0.normals, T_NS)
+    return truth.coverage_figures([mesh]) | {"completion": f"{how}; {plates}"}
 
 
 def demo(out: Path) -> dict:

@@ -24,7 +24,7 @@ from perception.cloud_update import Cloud, masked_exterior, opened_amount, part_
 from perception.completion_net import CompletionNet
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
-from perception.meshing import DEFAULT_MESHER, mesh_cloud
+from perception.meshing import DEFAULT_MESHER, as_plates, mesh_cloud
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan
 from perception.segmentation_data import END_CLASSES, MOVING, START_CLASSES, motion_vector, pair_labels
@@ -330,7 +330,11 @@ class Loop:
         completed_n, how = self.perception.complete(self.to_norm(static.points), np.zeros(7, np.float32), true_part=true_body,
                                                     to_norm=self.to_norm)
         completed = self.to_world(completed_n)
-        body = PartModel("body", None, static, completed, how, mesh_cloud(completed, self.config.mesher), true_body)
+        mesh = mesh_cloud(completed, self.config.mesher)
+        if not self.perception.oracle:  # the network blurs a wall's two faces into one sheet; the true surface has both
+            mesh, plates = as_plates(mesh, static.points, static.normals, self.T_NS)
+            how = f"{how}; {plates}"
+        body = PartModel("body", None, static, completed, how, mesh, true_body)
         (self.out / "body").mkdir(exist_ok=True)
         body.save(self.out / "body")
         completion_picture(self.to_norm(static.points), completed_n, self.to_norm(self.truth.surfaces[body.true_part]),

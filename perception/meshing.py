@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 import trimesh
+from scipy.spatial import cKDTree
 
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
@@ -75,3 +76,84 @@ def surface_samples(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> np.ndarray:
     """``n`` points uniformly on the mesh's area (E_recon's samples)."""
     points, _ = trimesh.sample.sample_surface(mesh, n, seed=seed)
     return np.asarray(points)
+
+
+# The static body's walls as plates (``as_plates``; normalised units). The completion blurs a wall's two faces into
+# one band and UNDC meshes one sheet inside it (bench_full48's bodies: the scanned exterior lay a median 0.010 from
+# the mesh), while the scans saw one face of most walls, and both faces of some, precisely (0.003).
+WALL_REACH = 0.06  # farthest apart the two faces of one wall are looked for in the scanned cloud
+WALL_LATERAL = 0.005  # the opposite face's point lies this close to the line along the first point's normal
+WALL_MIN = 0.002  # thinner than any wall: opposite normals nearer than this are one face's noise
+WALL_MIN_PAIRS = 50  # scanned points with an opposite face behind them, for a measured thickness
+PLATE_REACH = 0.02  # a mesh face takes the plane of the scanned points within this of its centre
+PLATE_ALIGN = 0.8  # |cosine| between a mesh face's normal and a scanned normal of the same plane
+PLATE_SNAP = 0.75  # of the thickness: a mesh face farther from a scanned plane is another face's sheet, or another wall's
+PLATE_NEIGHBOURS = 32
+
+
+def wall_thickness(points: np.ndarray, normals: np.ndarray) -> float | None:
+    """The walls' thickness seen in a scanned cloud (normals facing out of the surface): the median distance from a
+    point to the nearest point behind it whose normal faces the other way; None where too few such pairs were seen."""
+    k = min(4 * PLATE_NEIGHBOURS, len(points))
+    d, idx = cKDTree(points).query(points, k, distance_upper_bound=WALL_REACH)
+    found = np.isfinite(d)
+    idx = np.where(found, idx, 0)
+    v = points[:, None] - points[idx]
+    along = np.einsum("nkd,nd->nk", v, normals)
+    lateral = np.linalg.norm(v - along[..., None] * normals[:, None], axis=-1)
+    opposite = found & (np.einsum("nkd,nd->nk", normals[idx], normals) < -0.9) & (along > WALL_MIN) & (lateral < WALL_LATERAL)
+    seen = opposite.any(1)
+    if seen.sum() < WALL_MIN_PAIRS:
+        return None
+    return float(np.median(np.where(opposite, along, np.inf)[seen].min(1)))
+
+
+def as_plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, T_N: np.ndarray) -> tuple[trimesh.Trimesh, str]:
+    """A static body's ``mesh`` with its walls given their scanned faces and thickness: a mesh face with scanned
+    points of its plane nearby (``points``, ``normals`` facing out; the mesh's frame) moves onto them, and a copy of it
+    goes the measured wall thickness behind them, or onto the opposite face where the scans saw both; faces no scan
+    saw stay. A copy the mesh already has (a face within a third of the thickness) is left out. ``T_N`` (4x4) takes
+    the mesh's frame to the object's normalised frame, in whose units the walls are measured. Says what it did."""
+    R = T_N[:3, :3]
+    normals = np.asarray(normals, float) @ R.T
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    mesh_n = mesh.copy().apply_transform(T_N)
+    plated, how = _plates(mesh_n, np.asarray(points, float) @ R.T + T_N[:3, 3], normals)
+    return plated.apply_transform(np.linalg.inv(T_N)), how
+
+
+def _plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray) -> tuple[trimesh.Trimesh, str]:
+    t = wall_thickness(points, normals)
+    if t is None:
+        return mesh, "one sheet a wall (too few walls seen from both sides to measure their thickness)"
+    n, c = mesh.face_normals, mesh.triangles_center
+    d, idx = cKDTree(points).query(c, min(PLATE_NEIGHBOURS, len(points)), distance_upper_bound=PLATE_REACH)
+    near = np.isfinite(d)
+    idx = np.where(near, idx, 0)
+    facing = np.einsum("fkd,fd->fk", normals[idx], n)
+    height = np.einsum("fkd,fd->fk", points[idx] - c[:, None], n)
+    front, back = near & (facing > PLATE_ALIGN), near & (facing < -PLATE_ALIGN)
+    h_front, h_back = (np.ma.median(np.ma.masked_array(height, ~g), 1).filled(np.nan) for g in (front, back))  # NaN: none
+    h_front, h_back = (np.where(np.abs(h) < PLATE_SNAP * t, h, np.nan) for h in (h_front, h_back))
+    # The face's plane: its front's (normal along n) if seen, else its back's; the copy lies behind it.
+    onto = np.where(np.isfinite(h_front), h_front, h_back)
+    behind = np.where(np.isfinite(h_front), np.where(np.isfinite(h_back), h_back, h_front - t), h_back + t)
+    seen = np.isfinite(onto)
+    copy = seen & (cKDTree(surface_samples(mesh, int(np.clip(mesh.area / (t / 6) ** 2, 1000, 500_000))))
+                   .query(c + np.nan_to_num(behind)[:, None] * n)[0] > t / 3)
+    first = _displaced(mesh, np.nan_to_num(onto)[:, None] * n, np.ones(len(n), bool))
+    second = _displaced(mesh, np.nan_to_num(behind)[:, None] * n, copy)
+    return (trimesh.util.concatenate([first, second]),
+            f"walls as plates {t:.3f} thick (normalised): {seen.mean():.0%} of the faces on their scanned plane, {copy.mean():.0%} given a second face")
+
+
+def _displaced(mesh: trimesh.Trimesh, face_shift: np.ndarray, keep: np.ndarray) -> trimesh.Trimesh:
+    """The ``keep`` faces of ``mesh``, each vertex moved by the mean shift of its kept faces (a shift along a face's
+    normal does not depend on which way the normal points, so an unoriented sheet's faces agree)."""
+    faces = mesh.faces[keep]
+    shift, count = np.zeros_like(mesh.vertices), np.zeros(len(mesh.vertices))
+    np.add.at(shift, faces.ravel(), np.repeat(face_shift[keep], 3, axis=0))
+    np.add.at(count, faces.ravel(), 1)
+    out = trimesh.Trimesh(mesh.vertices + shift / np.maximum(count, 1)[:, None], faces, process=False)
+    out.remove_unreferenced_vertices()
+    return out

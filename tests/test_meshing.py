@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer
-from perception.meshing import mesh_cloud, surface_samples
+from perception.meshing import as_plates, mesh_cloud, surface_samples
 from perception.meshing_net import Grid, UNDCConfig, UNDCNet, dual_contour, edge_band, targets, vertex_features
 from perception.train_meshing import CloudNoise, MeshingTrainConfig, noisy_cloud, object_parts, thin_kept, train
 
@@ -83,3 +83,33 @@ def test_a_doors_completed_cloud_meshed_as_a_panel_keeps_its_inner_face():
 
     assert covered(mesh_cloud(cloud, panel=True)) > 0.85  # 0.93
     assert covered(mesh_cloud(cloud)) < 0.5
+
+
+def _sheet(x: float, n: int = 13, half: float = 0.3) -> trimesh.Trimesh:
+    """A square sheet in the plane x = ``x``, ``n`` x ``n`` vertices."""
+    y, z = np.meshgrid(np.linspace(-half, half, n), np.linspace(-half, half, n), indexing="ij")
+    v = np.stack([np.full(n * n, x), y.ravel(), z.ravel()], 1)
+    i = np.arange(n * n).reshape(n, n)[:-1, :-1].ravel()
+    return trimesh.Trimesh(v, np.concatenate([np.stack([i, i + n, i + 1], 1), np.stack([i + 1, i + n, i + n + 1], 1)]), process=False)
+
+
+def test_a_wall_meshed_as_one_sheet_gets_its_two_scanned_faces_back():
+    t = 0.025  # normalised, as a cabinet's wall
+    wall = trimesh.creation.box(extents=(t, 0.6, 0.6))
+    rng = np.random.default_rng(0)
+    front = np.column_stack([np.full(3000, t / 2), rng.uniform(-0.3, 0.3, (3000, 2))])
+    back = np.column_stack([np.full(600, -t / 2), rng.uniform(-0.3, 0.3, 600), rng.uniform(-0.3, 0.0, 600)])  # a strip seen from behind
+    points = np.concatenate([front, back]) + rng.normal(0, 0.001, (3600, 3))
+    normals = np.repeat([[1.0, 0, 0], [-1.0, 0, 0]], [3000, 600], axis=0)
+    mid = _sheet(0.0)  # where a completion that blurs both faces puts the mesher's one sheet
+    faces = surface_samples(wall, 20000, seed=3)
+    faces = faces[np.abs(np.abs(faces[:, 0]) - t / 2) < 1e-9]  # the two broad faces
+    faces = faces[np.abs(faces[:, 1:]).max(1) < 0.27]  # away from the sheet's rim
+    plated, how = as_plates(mid, points, normals, np.eye(4))
+    assert "0.02" in how and "plates" in how
+    d_mid = cKDTree(surface_samples(mid, 50000)).query(faces)[0]
+    d = cKDTree(surface_samples(plated, 100000)).query(faces)[0]
+    assert np.median(d_mid) > 0.012 and np.quantile(d, 0.95) < 0.004  # both faces, not the middle between them
+    # Seen from one side only, no thickness is measured and the sheet stays as it was.
+    same, how = as_plates(mid, front, np.repeat([[1.0, 0, 0]], 3000, axis=0), np.eye(4))
+    assert np.allclose(same.vertices, mid.vertices) and len(same.faces) == len(mid.faces) and "one sheet" in how
