@@ -332,7 +332,7 @@ class Loop:
         completed = self.to_world(completed_n)
         mesh = mesh_cloud(completed, self.config.mesher)
         if not self.perception.oracle:  # the network blurs a wall's two faces into one sheet; the true surface has both
-            mesh, plates = as_plates(mesh, static.points, static.normals, self.T_NS)
+            mesh, plates = as_plates(mesh, static.points, static.normals, completed, self.T_NS)
             how = f"{how}; {plates}"
         body = PartModel("body", None, static, completed, how, mesh, true_body)
         (self.out / "body").mkdir(exist_ok=True)

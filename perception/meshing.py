@@ -89,6 +89,9 @@ PLATE_REACH = 0.02  # a mesh face takes the plane of the scanned points within t
 PLATE_ALIGN = 0.8  # |cosine| between a mesh face's normal and a scanned normal of the same plane
 PLATE_SNAP = 0.75  # of the thickness: a mesh face farther from a scanned plane is another face's sheet, or another wall's
 PLATE_NEIGHBOURS = 32
+# of the thickness: a copy with no completed point this near lies where the network put no material (past a thin
+# shelf's or a rim's back); on bench_full48's bodies 0.7 kept most of the coverage at a lower CD and EMD than none.
+PLATE_SUPPORT = 0.7
 
 
 def wall_thickness(points: np.ndarray, normals: np.ndarray) -> float | None:
@@ -108,21 +111,22 @@ def wall_thickness(points: np.ndarray, normals: np.ndarray) -> float | None:
     return float(np.median(np.where(opposite, along, np.inf)[seen].min(1)))
 
 
-def as_plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, T_N: np.ndarray) -> tuple[trimesh.Trimesh, str]:
+def as_plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, completed: np.ndarray, T_N: np.ndarray) -> tuple[trimesh.Trimesh, str]:
     """A static body's ``mesh`` with its walls given their scanned faces and thickness: a mesh face with scanned
     points of its plane nearby (``points``, ``normals`` facing out; the mesh's frame) moves onto them, and a copy of it
     goes the measured wall thickness behind them, or onto the opposite face where the scans saw both; faces no scan
-    saw stay. A copy the mesh already has (a face within a third of the thickness) is left out. ``T_N`` (4x4) takes
-    the mesh's frame to the object's normalised frame, in whose units the walls are measured. Says what it did."""
+    saw stay. A copy is left out where the mesh already has it (a face within a third of the thickness) and where the
+    ``completed`` cloud the mesh was made from has no point near it. ``T_N`` (4x4) takes the mesh's frame to the
+    object's normalised frame, in whose units the walls are measured. Says what it did."""
     R = T_N[:3, :3]
     normals = np.asarray(normals, float) @ R.T
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     mesh_n = mesh.copy().apply_transform(T_N)
-    plated, how = _plates(mesh_n, np.asarray(points, float) @ R.T + T_N[:3, 3], normals)
+    plated, how = _plates(mesh_n, np.asarray(points, float) @ R.T + T_N[:3, 3], normals, np.asarray(completed, float) @ R.T + T_N[:3, 3])
     return plated.apply_transform(np.linalg.inv(T_N)), how
 
 
-def _plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray) -> tuple[trimesh.Trimesh, str]:
+def _plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, completed: np.ndarray) -> tuple[trimesh.Trimesh, str]:
     t = wall_thickness(points, normals)
     if t is None:
         return mesh, "one sheet a wall (too few walls seen from both sides to measure their thickness)"
@@ -139,8 +143,10 @@ def _plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray) -> t
     onto = np.where(np.isfinite(h_front), h_front, h_back)
     behind = np.where(np.isfinite(h_front), np.where(np.isfinite(h_back), h_back, h_front - t), h_back + t)
     seen = np.isfinite(onto)
-    copy = seen & (cKDTree(surface_samples(mesh, int(np.clip(mesh.area / (t / 6) ** 2, 1000, 500_000))))
-                   .query(c + np.nan_to_num(behind)[:, None] * n)[0] > t / 3)
+    target = c + np.nan_to_num(behind)[:, None] * n
+    absent = cKDTree(surface_samples(mesh, int(np.clip(mesh.area / (t / 6) ** 2, 1000, 500_000)))).query(target)[0] > t / 3
+    supported = cKDTree(completed).query(target)[0] < PLATE_SUPPORT * t
+    copy = seen & absent & supported
     first = _displaced(mesh, np.nan_to_num(onto)[:, None] * n, np.ones(len(n), bool))
     second = _displaced(mesh, np.nan_to_num(behind)[:, None] * n, copy)
     return (trimesh.util.concatenate([first, second]),

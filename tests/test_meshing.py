@@ -105,11 +105,15 @@ def test_a_wall_meshed_as_one_sheet_gets_its_two_scanned_faces_back():
     faces = surface_samples(wall, 20000, seed=3)
     faces = faces[np.abs(np.abs(faces[:, 0]) - t / 2) < 1e-9]  # the two broad faces
     faces = faces[np.abs(faces[:, 1:]).max(1) < 0.27]  # away from the sheet's rim
-    plated, how = as_plates(mid, points, normals, np.eye(4))
+    band = np.column_stack([rng.uniform(-t / 2, t / 2, 5000), rng.uniform(-0.3, 0.3, (5000, 2))])  # the blurred completion
+    plated, how = as_plates(mid, points, normals, band, np.eye(4))
     assert "0.02" in how and "plates" in how
     d_mid = cKDTree(surface_samples(mid, 50000)).query(faces)[0]
     d = cKDTree(surface_samples(plated, 100000)).query(faces)[0]
     assert np.median(d_mid) > 0.012 and np.quantile(d, 0.95) < 0.004  # both faces, not the middle between them
     # Seen from one side only, no thickness is measured and the sheet stays as it was.
-    same, how = as_plates(mid, front, np.repeat([[1.0, 0, 0]], 3000, axis=0), np.eye(4))
+    same, how = as_plates(mid, front, np.repeat([[1.0, 0, 0]], 3000, axis=0), band, np.eye(4))
     assert np.allclose(same.vertices, mid.vertices) and len(same.faces) == len(mid.faces) and "one sheet" in how
+    # Where the completion put no material behind the scanned face, no second face is made.
+    alone, how = as_plates(mid, points, normals, band[band[:, 0] > 0.008], np.eye(4))
+    assert len(alone.faces) == len(mid.faces) and "0% given a second face" in how
