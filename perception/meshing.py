@@ -79,8 +79,8 @@ def surface_samples(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> np.ndarray:
 
 
 # The static body's walls as plates (``as_plates``; normalised units). The completion blurs a wall's two faces into
-# one band and UNDC meshes one sheet inside it (bench_full48's bodies: the scanned exterior lay a median 0.010 from
-# the mesh), while the scans saw one face of most walls, and both faces of some, precisely (0.003).
+# one band and UNDC meshes one sheet inside it (bench_full48's bodies: the true exterior lay a median 0.004-0.015
+# from the mesh), while the scans saw one face of most walls, and both faces of some, precisely (0.003).
 WALL_REACH = 0.06  # farthest apart the two faces of one wall are looked for in the scanned cloud
 WALL_LATERAL = 0.005  # the opposite face's point lies this close to the line along the first point's normal
 WALL_MIN = 0.002  # thinner than any wall: opposite normals nearer than this are one face's noise
