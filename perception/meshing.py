@@ -85,10 +85,11 @@ WALL_REACH = 0.06  # farthest apart the two faces of one wall are looked for in 
 WALL_LATERAL = 0.005  # the opposite face's point lies this close to the line along the first point's normal
 WALL_MIN = 0.002  # thinner than any wall: opposite normals nearer than this are one face's noise
 WALL_MIN_PAIRS = 50  # scanned points with an opposite face behind them, for a measured thickness
+WALL_NEIGHBOURS = 128  # scanned points looked at for each one's opposite face
 PLATE_REACH = 0.02  # a mesh face takes the plane of the scanned points within this of its centre
 PLATE_ALIGN = 0.8  # |cosine| between a mesh face's normal and a scanned normal of the same plane
 PLATE_SNAP = 0.75  # of the thickness: a mesh face farther from a scanned plane is another face's sheet, or another wall's
-PLATE_NEIGHBOURS = 32
+PLATE_NEIGHBOURS = 32  # scanned points looked at for each mesh face's plane
 # of the thickness: a copy with no completed point this near lies where the network put no material (past a thin
 # shelf's or a rim's back); on bench_full48's bodies 0.7 kept most of the coverage at a lower CD and EMD than none.
 PLATE_SUPPORT = 0.7
@@ -97,8 +98,7 @@ PLATE_SUPPORT = 0.7
 def wall_thickness(points: np.ndarray, normals: np.ndarray) -> float | None:
     """The walls' thickness seen in a scanned cloud (normals facing out of the surface): the median distance from a
     point to the nearest point behind it whose normal faces the other way; None where too few such pairs were seen."""
-    k = min(4 * PLATE_NEIGHBOURS, len(points))
-    d, idx = cKDTree(points).query(points, k, distance_upper_bound=WALL_REACH)
+    d, idx = cKDTree(points).query(points, min(WALL_NEIGHBOURS, len(points)), distance_upper_bound=WALL_REACH)
     found = np.isfinite(d)
     idx = np.where(found, idx, 0)
     v = points[:, None] - points[idx]
