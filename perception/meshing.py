@@ -80,10 +80,11 @@ def surface_samples(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> np.ndarray:
 
 # The static body's walls as plates (``as_plates``; normalised units). The completion blurs a wall's two faces into
 # one band and UNDC meshes one sheet inside it (bench_full48's bodies: the true exterior lay a median 0.004-0.015
-# from the mesh), while the scans saw one face of most walls, and both faces of some, precisely (0.003).
+# from the mesh), while the scans saw one face of most walls, and both faces of some, to a median 0.003 (stop 38).
 WALL_REACH = 0.06  # farthest apart the two faces of one wall are looked for in the scanned cloud
 WALL_LATERAL = 0.005  # the opposite face's point lies this close to the line along the first point's normal
 WALL_MIN = 0.002  # thinner than any wall: opposite normals nearer than this are one face's noise
+WALL_OPPOSITE = -0.9  # cosine below which two scanned normals face opposite ways: a wall's two faces
 WALL_MIN_PAIRS = 50  # scanned points with an opposite face behind them, for a measured thickness
 WALL_NEIGHBOURS = 128  # scanned points looked at for each one's opposite face
 PLATE_REACH = 0.02  # a mesh face takes the plane of the scanned points within this of its centre
@@ -104,7 +105,7 @@ def wall_thickness(points: np.ndarray, normals: np.ndarray) -> float | None:
     v = points[:, None] - points[idx]
     along = np.einsum("nkd,nd->nk", v, normals)
     lateral = np.linalg.norm(v - along[..., None] * normals[:, None], axis=-1)
-    opposite = found & (np.einsum("nkd,nd->nk", normals[idx], normals) < -0.9) & (along > WALL_MIN) & (lateral < WALL_LATERAL)
+    opposite = found & (np.einsum("nkd,nd->nk", normals[idx], normals) < WALL_OPPOSITE) & (along > WALL_MIN) & (lateral < WALL_LATERAL)
     seen = opposite.any(1)
     if seen.sum() < WALL_MIN_PAIRS:
         return None
