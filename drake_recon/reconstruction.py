@@ -20,7 +20,7 @@ from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _a
 from drake_recon.metrics import mean_iou, n_executed, segmentation_accuracy
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
 from perception.action_selection import best_candidate, hot_count, should_stop
-from perception.cloud_update import Cloud, masked_exterior, opened_amount, part_cloud, update_static
+from perception.cloud_update import Cloud, labels_the_motion_allows, masked_exterior, opened_amount, part_cloud, update_static
 from perception.completion_net import CompletionNet
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
@@ -274,10 +274,16 @@ class Loop:
         t0_labels, t1_labels = pair_labels(S.points, ids0, int0, c1.points, c1.part_ids, c1.interior, part)
         L0, L1 = self.perception.segment(self.to_norm(S.points), S.normals, self.to_norm(c1.points), c1.normals, M,
                                          start_labels=t0_labels, end_labels=t1_labels)
+        fit = dc.replace(o.fit, range=opened_amount(S, L0, C1, L1, o.fit.type, o.fit.origin, o.fit.direction, o.fit.range))
+        L1, n_off = labels_the_motion_allows(S, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
         record["segmentation"] = {"mIoU_start": mean_iou(L0, t0_labels, len(START_CLASSES)),
                                   "mIoU_end": mean_iou(L1, t1_labels, len(END_CLASSES)),
                                   "A_seg_start": segmentation_accuracy(L0, t0_labels),
-                                  "A_seg_end": segmentation_accuracy(L1, t1_labels)}
+                                  "A_seg_end": segmentation_accuracy(L1, t1_labels),
+                                  "end_moving_outside_rest_box": n_off}
+        if n_off:
+            self.say(f"iter {k} | segmentation | {n_off} points of C1 labelled moving lie outside the object at rest once moved back: "
+                     "relabelled static or revealed")
         segmentation_picture(self.to_norm(S.points), self.to_norm(c1.points), (L0, L1), (t0_labels, t1_labels),
                              self.to_norm(self.c0.camera_poses[0][:3, 3]), iter_dir / "segmentation.png", f"iteration {k}")
         self.clock("segmentation", t0)
@@ -297,7 +303,6 @@ class Loop:
         t0 = time.perf_counter()
         name = f"part_{len(state.parts)}"
         self.say(f"iter {k} | completion | {name} ({o.fit.type})")
-        fit = dc.replace(o.fit, range=opened_amount(S, L0, C1, L1, o.fit.type, o.fit.origin, o.fit.direction, o.fit.range))
         record["range_fitted"], record["range_from_scans"] = o.fit.range, fit.range
         if part >= 0:  # evaluation: the amount C1 truly stood open, rad or m as the joint
             record["range_error"] = abs(fit.range - (c1.joint_positions[opened] - self.gt.parts[part].joint.lower))

@@ -4,7 +4,8 @@ Static cloud: C0 <- (C0 minus P0) plus P1_interior, de-duplicated on a voxel gri
 C0's own points win (they were seen at rest, the state the model is built in). Part cloud:
 the moving part's points of both states, C1's brought back into the rest pose by the
 inverse of the fitted motion, merged the same way: the completion network's input.
-Everything here is in the world frame (metres), as the robot's scans are.
+C1's labels are held to the fitted motion first (``labels_the_motion_allows``). Everything
+here is in the world frame (metres), as the robot's scans are.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from perception.segmentation_data import MOVING, REVEALED
+from perception.segmentation_data import MOVING, NEW_TOLERANCE, REVEALED, STATIC
 
 VOXEL = 0.005  # m; about the scans' point spacing on a 1 m object at 8,192 points
 OUTLIER_NEIGHBOURS, OUTLIER_RADIUS = 3, 0.04  # m; isolated points, several scan spacings from any other
@@ -70,6 +71,34 @@ def masked_exterior(exterior: Cloud, c0: Cloud, labels0: np.ndarray, part: Cloud
     on_part = labels0[cKDTree(c0.points).query(exterior.points)[1]] == MOVING
     near_part = cKDTree(part.points).query(exterior.points, distance_upper_bound=margin)[0] < margin
     return exterior.subset(~on_part & ~near_part)
+
+
+def in_rest_box(points: np.ndarray, c0: Cloud) -> np.ndarray:
+    """Which points lie inside C0's box grown by REST_BOX_MARGIN: where a part at rest can lie."""
+    lo, hi = c0.points.min(0) - REST_BOX_MARGIN, c0.points.max(0) + REST_BOX_MARGIN
+    return np.all((points >= lo) & (points <= hi), axis=1)
+
+
+def labels_the_motion_allows(c0: Cloud, c1: Cloud, labels1: np.ndarray, joint_type: str, origin: np.ndarray,
+                             direction: np.ndarray, amount: float) -> tuple[np.ndarray, int]:
+    """C1's labels with the points of a drawer that its motion cannot have carried taken off it, and
+    how many. A point labelled moving that the inverse motion puts outside C0's box was not on the
+    part at rest, which lies inside the object: it becomes revealed where C0 holds no point within
+    NEW_TOLERANCE of it, static where C0 does (the revealed class's definition). The network called
+    a table's slot, seen behind its drawer pulled full out, moving (bench_full50's table 0: 80 of 146
+    revealed points, end mIoU 0.78; 76 of them land outside the box). A door's rest pose is left to
+    the network: its points move by their distance from the hinge times the angle's error, and the
+    validation pairs' 2 degrees put 154-165 true points of two fridge doors outside the box."""
+    if joint_type != "prismatic":
+        return labels1, 0
+    moving = np.flatnonzero(labels1 == MOVING)
+    back = undo_motion(c1.subset(moving), joint_type, origin, direction, amount).points
+    off = moving[~in_rest_box(back, c0)]
+    labels = labels1.copy()
+    if len(off):
+        seen = cKDTree(c0.points).query(c1.points[off], distance_upper_bound=NEW_TOLERANCE)[0] < NEW_TOLERANCE
+        labels[off] = np.where(seen, STATIC, REVEALED)
+    return labels, len(off)
 
 
 def undo_motion(cloud: Cloud, joint_type: str, origin: np.ndarray, direction: np.ndarray, amount: float) -> Cloud:
@@ -181,8 +210,7 @@ def part_cloud(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, j
     CD 5.5 -> 31)."""
     p0 = c0.subset(labels0 == MOVING)
     moved_back = undo_motion(c1.subset(labels1 == MOVING), joint_type, origin, direction, amount)
-    lo, hi = c0.points.min(0) - REST_BOX_MARGIN, c0.points.max(0) + REST_BOX_MARGIN
-    moved_back = moved_back.subset(np.all((moved_back.points >= lo) & (moved_back.points <= hi), axis=1))
+    moved_back = moved_back.subset(in_rest_box(moved_back.points, c0))
     if len(p0) >= 30 and len(moved_back):
         if joint_type == "revolute":
             moved_back = moved_back.subset(cKDTree(p0.points).query(moved_back.points)[0] < NEAR_P0)

@@ -11,8 +11,8 @@ from drake_recon.cli import main
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
-from perception.cloud_update import (PANEL_THICKNESS, Cloud, dominant_plane, masked_exterior, merge, opened_amount, panel_angle, part_cloud,
-                                     undo_motion, update_static)
+from perception.cloud_update import (PANEL_THICKNESS, Cloud, dominant_plane, labels_the_motion_allows, masked_exterior, merge, opened_amount,
+                                     panel_angle, part_cloud, undo_motion, update_static)
 from perception.segmentation_data import MOVING, REVEALED, STATIC, SegmentationDataConfig, make_pair, object_pairs
 from perception.segmentation_net import VARIANTS, VOTE_DRAWS, SegmentationNet, SegmentationNetConfig, vote
 from perception.systems import SegmentationSystem, point_cloud
@@ -258,6 +258,28 @@ def test_the_part_cloud_keeps_a_drawer_inside_the_object_at_rest():
     assert part.points[:, 2].min() > 0.25  # the shelf, below the front's outline, too
     assert part.points[:, 0].min() < -0.4  # the drawer's floor, deep behind its front, stays
     assert len(part) > 550
+
+
+def test_c1_points_a_drawer_cannot_have_carried_are_taken_off_it():
+    rng = np.random.default_rng(4)
+    # C0: a table 0.6 deep (x from -0.3 to 0.3), its drawer's front at x = 0.3; a rail at the slot's back, seen at rest.
+    front = np.column_stack([np.full(300, 0.3), rng.uniform(0, 0.5, 300), rng.uniform(0.6, 0.7, 300)])
+    top = np.column_stack([rng.uniform(-0.3, 0.3, 600), rng.uniform(-0.5, 0.5, 600), np.full(600, 0.75)])
+    rail = np.column_stack([np.full(50, -0.25), rng.uniform(0, 0.5, 50), np.full(50, 0.6)])
+    c0 = Cloud(np.vstack([front, top, rail]), np.tile([1.0, 0, 0], (950, 1)))
+    # C1: the drawer pulled 0.3 out: its front, its floor 0.5 deep; the slot's back it uncovered, and the rail, all labelled moving.
+    floor = np.column_stack([rng.uniform(-0.2, 0.3, 300), rng.uniform(0, 0.5, 300), np.full(300, 0.62)]) + [0.3, 0, 0]
+    slot = np.column_stack([rng.uniform(-0.28, -0.2, 80), rng.uniform(0, 0.5, 80), np.full(80, 0.6)])
+    c1 = Cloud(np.vstack([front + [0.3, 0, 0], floor, slot, rail]), np.tile([0, 0, 1.0], (730, 1)))
+    labels1 = np.full(730, MOVING)
+    labels, n_off = labels_the_motion_allows(c0, c1, labels1, "prismatic", np.zeros(3), [1.0, 0, 0], 0.3)
+    assert (labels[:600] == MOVING).all()  # the drawer, moved back, lies inside the table
+    assert n_off == 130
+    assert (labels[600:680][np.abs(slot[:, 0] + 0.25) > 0.02] == REVEALED).all()  # the slot: nothing of C0 near it
+    assert (labels[680:] == STATIC).all()  # the rail: C0 saw it there
+    assert (labels1 == MOVING).all()  # the network's labels are left as they were
+    # A door's rest pose is the network's: its points move by the angle's error times their reach.
+    assert labels_the_motion_allows(c0, c1, labels1, "revolute", np.zeros(3), [0, 0, 1.0], 1.5) == (labels1, 0)
 
 
 def test_update_removes_the_part_adds_the_revealed_interior_and_deduplicates():
