@@ -279,7 +279,8 @@ def test_c1_points_a_drawer_cannot_have_carried_are_taken_off_it():
     assert (labels[680:] == STATIC).all()  # the rail: C0 saw it there
     assert (labels1 == MOVING).all()  # the network's labels are left as they were
     # A door's rest pose is the network's: its points move by the angle's error times their reach.
-    assert labels_the_motion_allows(c0, c1, labels1, "revolute", np.zeros(3), [0, 0, 1.0], 1.5) == (labels1, 0)
+    door_labels, n_door = labels_the_motion_allows(c0, c1, labels1, "revolute", np.zeros(3), [0, 0, 1.0], 1.5)
+    assert n_door == 0 and (door_labels == MOVING).all()
 
 
 def test_update_removes_the_part_adds_the_revealed_interior_and_deduplicates():
