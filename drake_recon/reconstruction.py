@@ -20,7 +20,8 @@ from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _a
 from drake_recon.metrics import mean_iou, n_executed, segmentation_accuracy
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
 from perception.action_selection import best_candidate, hot_count, should_stop
-from perception.cloud_update import Cloud, labels_the_motion_allows, masked_exterior, opened_amount, part_cloud, update_static
+from perception.cloud_update import (FITTINGS_REACH, Cloud, door_fittings, labels_the_motion_allows, masked_exterior, opened_amount, part_cloud,
+                                     update_static)
 from perception.completion_net import CompletionNet
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
@@ -311,6 +312,11 @@ class Loop:
         completed_n, how = self.perception.complete(self.to_norm(merged.points), M, normals=merged.normals, true_part=part,
                                                     to_norm=self.to_norm)
         completed = self.to_world(completed_n)
+        if not self.perception.oracle:  # the oracle's completion is the true surface already
+            fittings = door_fittings(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range, merged)
+            if len(fittings):
+                completed = np.concatenate([completed, fittings])
+                how = f"{how}; {len(fittings)} measured points of its inner fittings added (up to {FITTINGS_REACH} m behind its front)"
         self.clock("completion", t0)
         t0 = time.perf_counter()
         self.say(f"iter {k} | meshing | {name} ({self.config.mesher})")
@@ -318,6 +324,7 @@ class Loop:
         self.clock("meshing", t0)
         model = PartModel(name, fit, merged, completed, how, mesh, part if part >= 0 else None)
         model.save(iter_dir)
+        completed_n = self.to_norm(completed)
         completion_picture(self.to_norm(merged.points), completed_n, self.to_norm(self.truth.surfaces[part]) if part >= 0 else completed_n,
                            iter_dir / "completion.png", f"{name}: {how}")
         state.parts.append(model)

@@ -22,6 +22,8 @@ from perception.segmentation_data import MOVING, NEW_TOLERANCE, REVEALED, STATIC
 VOXEL = 0.005  # m; about the scans' point spacing on a 1 m object at 8,192 points
 OUTLIER_NEIGHBOURS, OUTLIER_RADIUS = 3, 0.04  # m; isolated points, several scan spacings from any other
 NEAR_P0 = 0.05  # m; P1 moved back lies this close to P0 (a part's thickness) or was mislabelled
+# m; how far behind a door's front its inner fittings reach (a fridge's bins stand 7 cm behind its 5 cm door)
+FITTINGS_REACH = 0.15
 REST_BOX_MARGIN = 0.02  # m; about the scans' noise and registration error at the box's faces
 # m; a reconstructed part's seam with its neighbours: the segmentation's boundary is uncertain by a few
 # scan spacings, and points left there drew pulls that rebuilt the part (storage seed 5: drawer_1's
@@ -197,15 +199,15 @@ def without_outliers(cloud: Cloud) -> Cloud:
 
 
 def part_cloud(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str, origin: np.ndarray,
-               direction: np.ndarray, amount: float, voxel: float = VOXEL) -> Cloud:
+               direction: np.ndarray, amount: float, reach: float = NEAR_P0, voxel: float = VOXEL) -> Cloud:
     """P0 plus P1 brought into the rest pose, de-duplicated, outliers removed. Static points of C1
     mislabelled as moving are carried by the whole motion, so of P1 only points that land inside
     C0's box (grown by REST_BOX_MARGIN) are kept: the part at rest lies inside the object. A
     drawer's cavity labelled moving landed behind the back wall, and its few dozen points
     stretched the part frame the completion works in (storage seed 5's drawer: E_recon CD 16 ->
-    1.6). Of a revolute part's P1, only points within NEAR_P0 of P0 are kept: a door's or lid's
-    inner face lands there, while a fridge door opened to 111 degrees swung its mislabelled shelves a
-    metre away (E_recon CD 75). A drawer keeps P1 within its front's outline: its box, which P0 never
+    1.6). Of a revolute part's P1, only points within ``reach`` (NEAR_P0) of P0 are kept: a door's or
+    lid's inner face lands there, while a fridge door opened to 111 degrees swung its mislabelled
+    shelves a metre away (E_recon CD 75). A drawer keeps P1 within its front's outline: its box, which P0 never
     saw, lies deep behind its front (the NEAR_P0 filter cut the default object's drawer to its front,
     CD 5.5 -> 31)."""
     p0 = c0.subset(labels0 == MOVING)
@@ -213,10 +215,24 @@ def part_cloud(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, j
     moved_back = moved_back.subset(in_rest_box(moved_back.points, c0))
     if len(p0) >= 30 and len(moved_back):
         if joint_type == "revolute":
-            moved_back = moved_back.subset(cKDTree(p0.points).query(moved_back.points)[0] < NEAR_P0)
+            moved_back = moved_back.subset(cKDTree(p0.points).query(moved_back.points)[0] < reach)
         else:
             moved_back = moved_back.subset(_behind_outline(moved_back.points, p0.points, direction))
     return without_outliers(merge(p0, moved_back, voxel))
+
+
+def door_fittings(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str, origin: np.ndarray,
+                  direction: np.ndarray, amount: float, merged: Cloud) -> np.ndarray:
+    """A door's measured points that ``merged`` (``part_cloud`` at NEAR_P0) leaves out: those up to
+    FITTINGS_REACH from P0 once moved back, a fridge door's bins. The completion network learned on
+    partials cut at NEAR_P0 (``completion_data``), so they join its output rather than its input: in
+    its input, fridge 0's door (bench_full51) lost coverage, 0.76 -> 0.49 (E_recon CD 0.60 -> 0.71),
+    and beside its output gained, 0.76 -> 0.87 (0.60 -> 0.52). None for a drawer, whose box
+    ``part_cloud`` keeps whole."""
+    if joint_type != "revolute" or not len(merged):
+        return np.zeros((0, 3))
+    fuller = part_cloud(c0, labels0, c1, labels1, joint_type, origin, direction, amount, reach=FITTINGS_REACH)
+    return fuller.points[cKDTree(merged.points).query(fuller.points)[0] > VOXEL]
 
 
 def _behind_outline(points: np.ndarray, front: np.ndarray, direction: np.ndarray) -> np.ndarray:

@@ -11,8 +11,8 @@ from drake_recon.cli import main
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
-from perception.cloud_update import (PANEL_THICKNESS, Cloud, dominant_plane, labels_the_motion_allows, masked_exterior, merge, opened_amount,
-                                     panel_angle, part_cloud, undo_motion, update_static)
+from perception.cloud_update import (PANEL_THICKNESS, Cloud, dominant_plane, door_fittings, labels_the_motion_allows, masked_exterior,
+                                     merge, opened_amount, panel_angle, part_cloud, undo_motion, update_static)
 from perception.segmentation_data import MOVING, REVEALED, STATIC, SegmentationDataConfig, make_pair, object_pairs
 from perception.segmentation_net import VARIANTS, VOTE_DRAWS, SegmentationNet, SegmentationNetConfig, vote
 from perception.systems import SegmentationSystem, point_cloud
@@ -238,6 +238,27 @@ def test_the_part_cloud_drops_static_points_mislabelled_as_moving():
     part = part_cloud(c0, np.full(400, MOVING), c1, np.full(460, MOVING), "revolute", np.zeros(3), [0, 0, -1.0], 1.9)
     assert np.abs(part.points[:, 0]).max() < 0.01  # the door's points only: the shelf, carried 1.9 rad back, is gone
     assert len(part) > 400
+
+
+def test_a_doors_bins_deeper_than_the_completions_input_join_its_output():
+    rng = np.random.default_rng(5)
+    # A fridge door at rest: its front at x = 0.05 (P0), hinged on the z axis at the origin; a bin 10 cm behind the front.
+    front = np.column_stack([np.full(400, 0.05), rng.uniform(0, 0.5, 400), rng.uniform(0, 0.8, 400)])
+    inner = front - [0.04, 0, 0]  # a 4 cm door
+    bin_ = np.column_stack([rng.uniform(-0.07, -0.05, 200), rng.uniform(0.05, 0.45, 200), np.full(200, 0.3)])
+    body = np.column_stack([rng.uniform(-0.6, 0.0, 300), np.full(300, -0.05), rng.uniform(0, 0.8, 300)])  # a side wall
+    c0 = Cloud(np.vstack([front, body]), np.tile([1.0, 0, 0], (700, 1)))
+    labels0 = np.r_[np.full(400, MOVING), np.full(300, STATIC)]
+    R = Rotation.from_rotvec([0, 0, 1.6]).as_matrix()
+    shelf = np.column_stack([rng.uniform(-0.5, -0.1, 60), rng.uniform(0.1, 0.4, 60), np.full(60, 0.4)])  # mislabelled
+    c1 = Cloud(np.vstack([inner @ R.T, bin_ @ R.T, shelf]), np.tile([1.0, 0, 0], (660, 1)))
+    args = (c0, labels0, c1, np.full(660, MOVING), "revolute", np.zeros(3), [0, 0, 1.0], 1.6)
+    merged = part_cloud(*args)
+    assert merged.points[:, 0].min() > 0.0  # the completion's input: the door's two faces, the bin 10-12 cm behind the front cut
+    fittings = door_fittings(*args, merged)
+    assert len(fittings) > 150 and np.all((fittings[:, 0] > -0.071) & (fittings[:, 0] < -0.049))  # the bin, and nothing else
+    assert np.abs(fittings[:, 2] - 0.3).max() < 1e-9  # the shelf, swung a metre away, stays out
+    assert len(door_fittings(c0, labels0, c1, np.full(660, MOVING), "prismatic", np.zeros(3), [1.0, 0, 0], 0.1, merged)) == 0
 
 
 def test_the_part_cloud_keeps_a_drawer_inside_the_object_at_rest():
