@@ -30,8 +30,9 @@ from perception.weights import OPENED_SLACK, backbone_config, check_cloud, load_
 VARIANTS = ("full", "wo_motion", "baseline")
 MOTION_DIM = 7
 # FPS draws voted on in ``label_scans``. On the 79 validation pairs' whole scans, every point scored (mIoU start / end):
-# one draw, the rest labelled by the nearest drawn point, 0.967 / 0.896; 8 draws 0.978 / 0.917.
-VOTE_DRAWS = 8
+# one draw, the rest labelled by the nearest drawn point, 0.967 / 0.896; 8 draws 0.978 / 0.917; 16 draws 0.979 / 0.921,
+# every category up, at 4.5 s a pair against 2.1.
+VOTE_DRAWS = 16
 
 
 @dc.dataclass(frozen=True)
