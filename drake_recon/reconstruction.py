@@ -316,6 +316,7 @@ class Loop:
             fittings = door_fittings(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range, merged)
             if len(fittings):
                 completed = np.concatenate([completed, fittings])
+                completed_n = self.to_norm(completed)
                 how = f"{how}; {len(fittings)} measured points of its inner fittings added (up to {FITTINGS_REACH} m behind its front)"
         self.clock("completion", t0)
         t0 = time.perf_counter()
@@ -324,7 +325,6 @@ class Loop:
         self.clock("meshing", t0)
         model = PartModel(name, fit, merged, completed, how, mesh, part if part >= 0 else None)
         model.save(iter_dir)
-        completed_n = self.to_norm(completed)
         completion_picture(self.to_norm(merged.points), completed_n, self.to_norm(self.truth.surfaces[part]) if part >= 0 else completed_n,
                            iter_dir / "completion.png", f"{name}: {how}")
         state.parts.append(model)
