@@ -83,6 +83,12 @@ def test_selection_drops_near_failures_and_terminates():
     assert not should_stop(0, cfg, 0)  # the first map always gets its best pull
     # ... and a candidate no base pose reached was skipped, not executed: it does not use that pull up.
     assert not should_stop(0, cfg, n_executed([{"executed": False}])) and should_stop(0, cfg, n_executed([{"executed": False}, {}]))
+    # A lone spike among cold points loses to a patch that is warm all over: the cup seals on a patch.
+    patch = np.column_stack([np.linspace(0.5, 0.58, 9), np.zeros(9), np.zeros(9)])
+    spike = np.column_stack([np.linspace(0.0, 0.08, 9), np.zeros(9), np.zeros(9)])
+    I_sp = np.r_[np.full(9, 0.3), np.full(9, 0.01)]
+    I_sp[13] = 0.6
+    assert best_candidate(np.r_[patch, spike], I_sp, [], cfg) < 9
     hot = np.column_stack([np.linspace(0.0, 0.2, 40), np.zeros(40), np.zeros(40)])  # 40 hot points 5.1 mm apart
     assert hot_count(hot, np.full(40, 0.9), [], cfg) == 40
     assert hot_count(hot, np.full(40, 0.9), [hot[20]], cfg) == 21  # a failed pull drops its neighbours from the count
