@@ -29,6 +29,13 @@ SAME_SIDE = 0.2  # cosine between a point's normal and a dome view direction: th
 SAME_FACE = 0.004  # m; a dome point this close lies on the same face (the thinnest wall is 8 mm)
 HIDDEN_PIXEL = 8  # C0's depth buffer for hidden_at_rest: 8 x 8 camera pixels a cell (8,192 points leave finer cells empty)
 HIDDEN_MARGIN = 0.02  # m behind C0's surface on the line of sight: hidden at rest
+# A dome pixel with a surface nearer by SLIT_DEPTH within SLIT_PX pixels on both sides of it (across a
+# row or a column) looks through a slit; what is seen only so is not seen: through the 3 mm clearance
+# between a closed door and its carcass (a pixel or two wide), a microwave's dome cameras saw stripes of
+# its cavity floor, 198 of 591 floor points of its C1. One side is an edge, not a slit: past a drawer's
+# rim, its inner wall seen at a grazing angle.
+SLIT_PX = 3
+SLIT_DEPTH = 0.03  # m
 NEARER = 0.1  # m: a nearer front view that gains less than this is not worth another view (a drive, for the robot)
 
 
@@ -145,10 +152,11 @@ class Scanner:
         self._dome: list[tuple[cKDTree, np.ndarray] | None] | None = dome
 
     # --- rendering -------------------------------------------------------------------
-    def render(self, context, X_WC: np.ndarray | None, rng: np.random.Generator | None) -> View:
+    def render(self, context, X_WC: np.ndarray | None, rng: np.random.Generator | None, through_slits: bool = True) -> View:
         """One depth + label view, back-projected to world points; noise when ``rng`` is given.
 
         ``X_WC`` moves a free camera there; None takes the camera where it is (the head).
+        ``through_slits=False`` leaves out the pixels that look through a slit (SLIT_PX).
         """
         camera = self.world.camera
         if X_WC is None:
@@ -159,6 +167,8 @@ class Scanner:
         label = np.asarray(self.world.diagram.GetOutputPort("label_image").Eval(context).data)[..., 0]
         part = _lookup(label, self.world.label_to_part)
         valid = np.isfinite(depth) & (part >= 0)
+        if not through_slits:
+            valid &= ~_through_slit(depth)
         v, u = np.nonzero(valid)
         z = depth[v, u].astype(np.float64)
         clean = self._backproject(u, v, z, X_WC)
@@ -334,7 +344,7 @@ class Scanner:
         poses = self.world.link_poses(context)
         per_part: list[list[tuple[np.ndarray, np.ndarray]]] = [[] for _ in poses]
         for X in self.dome_views():
-            view = self.render(context, X, rng=None)
+            view = self.render(context, X, rng=None, through_slits=False)
             for k in np.unique(view.part_ids):
                 X_LW = np.linalg.inv(poses[k])
                 p = view.clean[view.part_ids == k]
@@ -367,6 +377,19 @@ class Scanner:
             # estimated normal is unreliable at edges).
             flags[sel] = ~(((cos > SAME_SIDE) & np.isfinite(d)).any(1) | (d[:, 0] < SAME_FACE))
         return flags
+
+
+def _through_slit(depth: np.ndarray) -> np.ndarray:
+    """Pixels with a surface nearer by SLIT_DEPTH within SLIT_PX on both sides, along a row or a column."""
+    far = depth - SLIT_DEPTH
+    padded = np.pad(depth, SLIT_PX, constant_values=np.inf)
+    h, w = depth.shape
+    slit = np.zeros(depth.shape, bool)
+    for dv, du in ((0, 1), (1, 0)):
+        sides = [np.min([padded[SLIT_PX + s * j * dv:SLIT_PX + s * j * dv + h, SLIT_PX + s * j * du:SLIT_PX + s * j * du + w]
+                         for j in range(1, SLIT_PX + 1)], axis=0) < far for s in (-1, 1)]
+        slit |= sides[0] & sides[1]
+    return slit
 
 
 def _lookup(label: np.ndarray, table: dict[int, int]) -> np.ndarray:

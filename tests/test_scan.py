@@ -8,7 +8,7 @@ from conftest import scan_with
 from drake_recon.errors import InputError
 from drake_recon.objects.categories import CATEGORIES
 from drake_recon.world import Scenario, build_world
-from perception.scanning import Scan, Scanner, View, view_error_mm
+from perception.scanning import SLIT_PX, Scan, Scanner, View, _through_slit, view_error_mm
 
 SCAN_CASES = [(c, 0) for c in CATEGORIES] + [(c, 1) for c in ("storage", "table", "refrigerator")]
 
@@ -25,6 +25,30 @@ def test_opening_a_part_reveals_interior_points(scanner_of, category, seed):
         opened, _ = scan_with(scanner, {part.name: 1.0})
         assert opened.interior.mean() > 0.05, f"opening {part.name} revealed nothing"
         assert opened.interior.sum() > 20 * max(rest.interior.sum(), 1)
+
+
+def test_a_surface_seen_only_through_a_slit_is_not_seen():
+    depth = np.full((40, 40), 2.0)  # a far wall
+    depth[:, :18] = depth[:, 20:] = 1.0  # a nearer panel with a 2-pixel slit in it
+    depth[25:, 30:] = 3.0  # past the panel's corner, one nearer side only: an edge, not a slit
+    slit = _through_slit(depth)
+    assert slit[:, 18:20].all() and slit.sum() == 2 * 40
+    depth[:, 18 - SLIT_PX:20 + SLIT_PX] = 2.0  # a slit 2 SLIT_PX + 2 pixels wide: its middle is a view
+    assert not _through_slit(depth)[:, 18:20].any()
+
+
+def test_a_closed_microwaves_cavity_floor_is_interior_though_its_doors_clearance_is_open(scanner_of):
+    # A dome camera above the front looks down the 3 mm clearance between the door and the carcass's top
+    # onto the cavity floor: such stripes were flagged seen at rest (0.67 of these 269 floor points interior).
+    scanner = scanner_of("microwave", 0)
+    opened, _ = scan_with(scanner, {"door_0": 1.0})
+    rest, _ = scan_with(scanner, {})
+    door_y = rest.points[rest.part_ids == rest.part_names.index("door_0"), 1]
+    body = opened.points[opened.part_ids == 0]
+    floor = ((opened.part_ids == 0) & (opened.normals[:, 2] > 0.9) & (opened.points[:, 2] < body[:, 2].min() + 0.02)
+             & (opened.points[:, 0] < body[:, 0].max() - 0.03) & (opened.points[:, 1] > door_y.min() + 0.02)
+             & (opened.points[:, 1] < door_y.max() - 0.02))
+    assert floor.sum() > 100 and opened.interior[floor].mean() > 0.97
 
 
 @pytest.mark.parametrize("category,seed", [(c, 2) for c in CATEGORIES])
