@@ -55,6 +55,7 @@ NORMAL_AGREE_DEG = 60.0  # registration pairs facing farther apart are different
 WEAK_INFORMATION = 1e-3
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
+APPROACH_STEP = 0.03  # m; the steps of ``come_in_along`` where one edge from there collides
 FOLLOW_NO_FURTHER = "the robot can follow the fitted motion no further"
 OUT_OF_REACH = "from where the base truly stands the arm cannot reach the pre-contact pose"
 NO_BASE_POSE = "no base pose reaches the approach and the pull"  # planned before anything moves
@@ -346,10 +347,26 @@ class Executive:
         q_out = self.scene.solve_ik(pre + APPROACH_OUT * d, -d, q_fixed, fix_base=True, q_nominal=q_fixed)
         if q_out is not None and not self.move_to(q_out):
             return "no collision-free arm path to the approach"
-        if not self.move_to(q_fixed):
+        if not self.move_to(q_fixed) and not self.come_in_along(pre, d, q_fixed):
             return "no collision-free arm path to the pre-contact pose"
         miss = float(np.linalg.norm(self.cup()[0] - pre))
         return None if miss < 0.02 else f"the cup stopped {100 * miss:.0f} cm short of the pre-contact pose"
+
+    def come_in_along(self, pre: np.ndarray, d: np.ndarray, q_pre: np.ndarray) -> bool:
+        """Down the approach axis to the pre-contact pose ``q_pre`` in IK steps of APPROACH_STEP, from as far out
+        as APPROACH_OUT as a pose is found: one joint-space edge can swing the gripper into the face (trash can
+        seed 0's lid: from the folded arm, 1.6 mm deep at 95 % of the edge). False when the steps find no free path."""
+        q, on_axis = q_pre, False
+        for s in np.arange(APPROACH_OUT, 0.0, -APPROACH_STEP):
+            q_s = self.scene.solve_ik(pre + s * d, -d, q, fix_base=True, q_nominal=q)
+            if q_s is None:
+                if on_axis:
+                    return False
+                continue
+            if not self.move_to(q_s):
+                return False
+            q, on_axis = q_s, True
+        return on_axis and self.move_to(q_pre)
 
     def _stand_toward(self, point: np.ndarray, approach: np.ndarray, centre: np.ndarray | None) -> np.ndarray:
         """The horizontal direction from ``point`` to where the base stands: out of the face; for a face
