@@ -4,7 +4,7 @@ Depth and label images come from Drake's VTK renderer through the scene graph's
 ``QueryObject`` at any camera pose, the way a head camera sees the world once the robot
 has driven there. Each point carries its ground-truth part (from the label image) and an
 ``interior`` flag: the point lies on a surface that no camera on a dome around the object
-sees with every part closed (DESIGN.md section 5).
+sees with every part closed, through a slit not counted (DESIGN.md section 5).
 """
 
 from __future__ import annotations
