@@ -1,8 +1,9 @@
 """Action selection and termination from the interactability map (the paper's steps 3 and 10).
 
-Highest I first, judged over the patch within r of each point; a failed pull drops every candidate within r of its point; a reconstructed
-part's points are masked out before the map is computed again; the loop stops after an
-iteration when Count(I > T_a) < T_c over the candidates left. All three figures are
+Highest I first, judged by the median over the patch within r of each point; a failed pull
+drops every candidate within r of its point; a reconstructed part's points are masked out
+before the map is computed again; the loop stops after an iteration when Count(I > T_a) < T_c
+over the candidates left. All three figures are
 configuration (the paper's by default).
 """
 

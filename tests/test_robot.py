@@ -237,12 +237,11 @@ def test_the_robots_near_front_view_is_localised_on_its_first_look(object_dirs):
 
 def test_a_lid_the_one_edge_from_the_folded_arm_clips_is_reached_down_its_approach_axis(object_dirs, monkeypatch):
     # Trash can seed 0 (the oracle's first pull): from the folded arm, the one joint-space edge to the
-    # pre-contact pose over the lid swung the gripper 1.6 mm into it, and the part was never pulled.
+    # pre-contact pose over the lid swung the gripper 1.6 mm into it, and the pull failed (the network loop then ended).
     world = build_world(Scenario(object_dir=str(object_dirs("trashcan", 0)), robot=RobotConfig(enabled=True)))
     exe = Executive(world, PlanningScene(world), Scanner(world), np.random.default_rng(0))
     point, approach = np.array([0.162, 0.013, 0.602]), np.array([-0.0623, -0.1153, 0.9914])
-    q_pre = exe.q()
-    q_pre[:13] = [0.7457, 0.563, 3.9135, 0.1925, -0.0, 0.4204, -0.0003, 0.1026, -0.0184, -0.1634, -0.0209, 1.6872, 0.0]
+    q_pre = np.array([0.7457, 0.563, 3.9135, 0.1925, -0.0, 0.4204, -0.0003, 0.1026, -0.0184, -0.1634, -0.0209, 1.6872, 0.0])
     came_in, come_in_along = [], Executive.come_in_along
     monkeypatch.setattr(Executive, "come_in_along", lambda self, *a: came_in.append(come_in_along(self, *a)) or came_in[-1])
     assert exe.reach_from(q_pre, point, approach, None) is None
