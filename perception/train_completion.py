@@ -30,7 +30,7 @@ from perception.completion_net import MOTION_DIM, CompletionNet, CompletionNetCo
 from perception.object_datasets import object_of, split_files
 from perception.sampling import farthest_point_indices
 from perception.segmentation_data import MotionNoise, noisy_axis
-from perception.weights import earlier_log, model_card, publish, shown
+from perception.weights import earlier_log, lineage, model_card, publish, shown
 
 EVAL_POINTS = 2048  # samples per part for CD and EMD (DESIGN.md section 5)
 RANGE_ERROR = 0.05  # share of the opened amount the fit gets wrong (bench robot: range error about 5 %)
@@ -207,8 +207,7 @@ def train(config: CompletionTrainConfig, quiet: bool = False) -> dict:
                            f"{MotionNoise().position} units, {RANGE_ERROR:.0%} of the range)",
          "command": f"drake-recon train completion --data {config.data} --pairs {config.pairs} --out {shown(out)} "
                     f"--epochs {config.epochs}" + (f" --init {shown(Path(config.init))} --lr {config.lr:g}" if config.init else ""),
-         **({"continued_from": f"{shown(Path(config.init))}, trained by `{before.get('command', '?')}` "
-                               f"({before.get('training_time', '?')})"} if config.init else {}),
+         **({"continued_from": lineage(config.init, before)} if config.init else {}),
          "loss": "Chamfer-L1 at every stage (seeds, coarse, each upsampling)",
          "metrics": "object's normalised frame, 2,048 points: CD x1e3, EMD x1e2; cd_floor = two 2,048-point draws of the 8,192 truth samples"},
         net, config, history, wall, log_path)

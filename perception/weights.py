@@ -56,6 +56,13 @@ def earlier_log(init: str, columns: list[str]) -> tuple[list[list[str]], int, in
             float(rows[-1]["wall_s"]))
 
 
+def lineage(init: str, before: dict) -> str:
+    """What a continued run went on from, back to the first training: a card that named only the last run lost the
+    earlier ones' commands and times at the second fine-tune."""
+    line = f"{shown(Path(init))}, trained by `{before.get('command', '?')}` ({before.get('training_time', '?')})"
+    return f"{line}; that one continued from {before['continued_from']}" if "continued_from" in before else line
+
+
 def model_card_markdown(card: dict) -> str:
     lines = [f"# {card['name']}", "", card["summary"], ""]
     lines += [f"- **{k}**: {v}" for k, v in card["facts"].items()]

@@ -17,6 +17,7 @@ from perception.segmentation_data import MOVING, REVEALED, STATIC, SegmentationD
 from perception.segmentation_net import VARIANTS, VOTE_DRAWS, SegmentationNet, SegmentationNetConfig, vote
 from perception.systems import SegmentationSystem, point_cloud
 from perception.train_segmentation import MODEL_FILES, SegTrainConfig, lovasz_softmax, train
+from perception.weights import lineage
 
 
 @pytest.fixture(scope="module")
@@ -124,6 +125,8 @@ def test_a_fine_tune_goes_on_from_weights_and_says_so(tiny_segmentation, tmp_pat
                  quiet=True)
     assert f"--init {out}" in card["facts"]["command"] and "--lovasz-weight 1" in card["facts"]["command"]
     assert card["facts"]["continued_from"].startswith(str(out))
+    again = lineage(str(tuned), card["facts"])  # a fine-tune of this fine-tune names both runs before it
+    assert again.startswith(f"{tuned}, trained by `drake-recon train segmentation") and f"that one continued from {out}" in again
     before = out.with_suffix(".csv").read_text().splitlines()
     rows = tuned.with_suffix(".csv").read_text().splitlines()
     assert len(rows) == 2 * len(before) - 1  # the earlier curve, then this one's
