@@ -30,7 +30,7 @@ from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
 from perception.interaction_net import InteractionNet, InteractionNetConfig
 from perception.object_datasets import object_of, split_files
-from perception.weights import model_card, publish, shown
+from perception.weights import lineage, model_card, publish, shown
 from perception.interaction_rules import cone_directions
 
 LOSS_WEIGHTS = (1.0, 1.0, 50.0)  # critic, proposal, interactability (the paper)
@@ -211,6 +211,7 @@ def warm_start(path: str) -> InteractionNet:
     missing, unexpected = net.load_state_dict(old.state_dict(), strict=False)
     if unexpected or any(not k.startswith("context.") for k in missing):
         raise InputError(f"{path} holds another network than the interaction network's config")
+    net.card = old.card  # what the new card's lineage names
     return net
 
 
@@ -224,6 +225,7 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
     say = (lambda *_: None) if quiet else (lambda m: print(f"[train] {m}", file=sys.stderr, flush=True))
     say(f"{len(tr)} training states from {len(train_files)} objects, {len(va) if va else 0} validation states")
     net = warm_start(config.init) if config.init else InteractionNet(InteractionNetConfig())
+    before = getattr(net, "card", {}).get("facts", {})
     draws = np.array([dict(config.oversample).get(c, 1) for c in tr.category])
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     out = Path(config.out)
@@ -278,6 +280,7 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
                     f"--epochs-critic {config.epochs_critic} --epochs-joint {config.epochs_joint}"
                     + (f" --init {shown(Path(config.init))} --lr {config.lr:g}" if config.init else "")
                     + (" --oversample " + " ".join(f"{c}={k}" for c, k in config.oversample) if config.oversample else ""),
+         **({"continued_from": lineage(config.init, before)} if config.init else {}),
          "oversampled": ", ".join(f"{c} x{k}" for c, k in config.oversample) or "none",
          "loss_weights": "critic 1, proposal 1, interactability 50",
          "interactability_target": "the critic's mean around the proposal (the paper's)" if map_target == "critic"

@@ -126,6 +126,14 @@ def test_weights_trained_without_the_global_context_warm_start_it_unchanged(tmp_
     assert not np.allclose(plain.predict(states["xyz"][0], states["normals"][0])[0], net.predict(states["xyz"][0], states["normals"][0])[0])
 
 
+def test_a_fine_tune_names_the_weights_it_went_on_from(tiny_model):
+    path, first = tiny_model
+    card = train(TrainConfig(data=str(path.parent), out=str(path.parent / "tuned.pt"), epochs_critic=0, epochs_joint=1, batch=2,
+                             init=str(path), lr=1e-4), quiet=True)
+    assert f"--init {path}" in card["facts"]["command"]
+    assert card["facts"]["continued_from"] == f"{path}, trained by `{first['facts']['command']}` ({first['facts']['training_time']})"
+
+
 def test_an_oversampled_category_is_drawn_that_many_times_an_epoch(tiny_model):
     root = tiny_model[0].parent
     train(TrainConfig(data=str(root), out=str(root / "x3.pt"), epochs_critic=1, epochs_joint=0, batch=2, oversample=(("storage", 3),)),
