@@ -6,7 +6,7 @@ leaves, its own body filtered out), where the map peaks lower: at the T_a calibr
 free-camera scans (0.6) the loop stopped before the first pull on 6 of 21 test objects. Here
 the robot scans the held-out objects of the training split (the card's validation objects,
 never a test object), the states are built and labelled as the training data is
-(``labelled_states``: rest, and parts masked out with the interior their opening revealed), and
+(``labelled_states``: rest, and parts masked out as the loop masks them), and
 T_a is chosen by the training's own criterion (``calibrate_T_a``). The result goes into the
 model card, which the loop reads (``InteractionNet.T_a``).
 """
@@ -47,7 +47,7 @@ def robot_states(job: tuple[str, int, str]) -> list[tuple[np.ndarray, np.ndarray
     c0 = Executive(world, PlanningScene(world), Scanner(world, dome=free.prepare_ground_truth()), rng).scan_object().for_interaction
     T_NS = scan_frame(c0.points)  # as the loop normalises the network's input
     return [(pts @ T_NS[:3, :3].T + T_NS[:3, 3], nrm, is_live(scores))
-            for pts, nrm, _, _, scores in labelled_states(c0, gt, free_world, free, rng, InteractionDataConfig())]
+            for pts, nrm, _, _, scores in labelled_states(c0, gt, rng, InteractionDataConfig())]
 
 
 def held_out_seeds(per_category: int) -> list[int]:

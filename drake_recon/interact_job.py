@@ -28,7 +28,7 @@ from drake_recon.pictures import interactability_picture
 from drake_recon.objects.ground_truth import GroundTruth, PartTruth
 from drake_recon.objects.source import ObjectSource
 from drake_recon.world import LOOP_TIME_STEP, Scenario, World, build_world
-from perception.action_selection import SelectionConfig, best_candidate, hot_count, should_stop
+from perception.action_selection import SelectionConfig, best_candidate, hot_count, off_seam, should_stop
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
 from perception.interaction_rules import on_face, rule_labels, sealable
@@ -454,7 +454,8 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, syste
             failed.append(action.point)
             continue
         if name and share[name] > 0.01:
-            masked |= look.part_ids == moving[name]  # GROUND-TRUTH mask: this job scans no opened state
+            part = look.part_ids == moving[name]  # GROUND-TRUTH mask: this job scans no opened state
+            masked |= part | ~off_seam(look.points, look.points[part])  # and its seam, as the loop's and the training's
             if name in found:
                 # The mask missed the point: labelled by the face it lay on (storage seed 5: a door's top edge
                 # under a drawer), it sealed on the drawer found before, and was chosen again 13 times.

@@ -16,6 +16,11 @@ from scipy.spatial import cKDTree
 
 from drake_recon.config import PAPER
 
+# m; a reconstructed part's seam with its neighbours: the segmentation's boundary is uncertain by a few
+# scan spacings, and points left there drew pulls that rebuilt the part (storage seed 5: drawer_1's
+# edge, 14 mm from its merged cloud, pulled again after the drawer was reconstructed).
+PART_MASK_MARGIN = 0.02
+
 
 @dc.dataclass
 class SelectionConfig:
@@ -30,6 +35,13 @@ def live(points: np.ndarray, failed: list[np.ndarray], config: SelectionConfig) 
     for p in failed:
         ok &= np.linalg.norm(points - p, axis=1) > config.r
     return ok
+
+
+def off_seam(points: np.ndarray, part_points: np.ndarray, margin: float = PART_MASK_MARGIN) -> np.ndarray:
+    """Which ``points`` lie farther than ``margin`` from every point of a reconstructed part: the seam its mask leaves."""
+    if not len(part_points):
+        return np.ones(len(points), bool)
+    return cKDTree(part_points).query(points, distance_upper_bound=margin)[0] >= margin
 
 
 def hot_count(points: np.ndarray, I: np.ndarray, failed: list[np.ndarray], config: SelectionConfig) -> int:

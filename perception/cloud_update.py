@@ -17,6 +17,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from perception.action_selection import PART_MASK_MARGIN, off_seam
 from perception.segmentation_data import MOVING, NEW_TOLERANCE, REVEALED, STATIC
 
 VOXEL = 0.005  # m; about the scans' point spacing on a 1 m object at 8,192 points
@@ -25,10 +26,6 @@ NEAR_P0 = 0.05  # m; P1 moved back lies this close to P0 (a part's thickness) or
 # m; how far behind a door's front its inner fittings reach (a fridge's bins stand 7 cm behind its 5 cm door)
 FITTINGS_REACH = 0.15
 REST_BOX_MARGIN = 0.02  # m; about the scans' noise and registration error at the box's faces
-# m; a reconstructed part's seam with its neighbours: the segmentation's boundary is uncertain by a few
-# scan spacings, and points left there drew pulls that rebuilt the part (storage seed 5: drawer_1's
-# edge, 14 mm from its merged cloud, pulled again after the drawer was reconstructed).
-PART_MASK_MARGIN = 0.02
 # A door's or lid's panel (``panel_angle``): its plane holds this share of the part's points within
 # PANEL_THICKNESS (m; under a panel's thickness, so one face wins), and its normal stands at least
 # PANEL_ACROSS_AXIS (sine) off the hinge's direction, as a plane holding the hinge does.
@@ -71,8 +68,7 @@ def masked_exterior(exterior: Cloud, c0: Cloud, labels0: np.ndarray, part: Cloud
     """The interaction map's input once a part is reconstructed (the paper's mask): the exterior
     without the points C0 labelled moving, nor those within ``margin`` of the part's merged cloud."""
     on_part = labels0[cKDTree(c0.points).query(exterior.points)[1]] == MOVING
-    near_part = cKDTree(part.points).query(exterior.points, distance_upper_bound=margin)[0] < margin
-    return exterior.subset(~on_part & ~near_part)
+    return exterior.subset(~on_part & off_seam(exterior.points, part.points, margin))
 
 
 def in_rest_box(points: np.ndarray, c0: Cloud) -> np.ndarray:

@@ -1,9 +1,10 @@
 """Training data of the interaction network: scans of generated objects with rule labels.
 
-Per object (training seeds, all seven categories): the rest-state scan C0, plus states
-the loop produces after it has reconstructed some parts: those parts' points removed and
-the static interior their opening revealed added (C0 <- (C0 minus P0) plus P^2), down to
-the static body alone, where every label is 0 (what teaches termination). Each state is
+Per object (training seeds, all seven categories): the rest-state scan C0, plus the states
+the loop's map sees after it has reconstructed some parts: C0 without those parts' points and
+the seam their mask leaves (``cloud_update.masked_exterior``), down to the static body alone,
+where every label is 0 (what teaches termination). The interior an opening revealed stays out,
+as it stays out of the loop's map input (``LoopState.exterior``). Each state is
 4,096 FPS points in the scan's own normalised frame (its bounding box into the unit box,
 as the robot normalises C0), with the noise model on, and K = 10 rule-scored pull
 directions per point; optionally Where2Act-style labels too (pulls executed in Drake at
@@ -20,6 +21,7 @@ import numpy as np
 from drake_recon.config import PAPER
 from drake_recon.objects.categories import CATEGORIES
 from drake_recon.objects.model import normalisation
+from perception.action_selection import off_seam
 from perception.interaction_rules import rule_labels, sealable
 from perception.object_datasets import build_per_object, generated
 from perception.sampling import farthest_point_indices
@@ -50,7 +52,7 @@ def object_states(category: str, seed: int, config: InteractionDataConfig) -> di
         T_NS = scan_frame(c0.points)
         labeller = Where2ActLabeller(tmp) if config.where2act_pulls else None
         out = {key: [] for key in ("xyz", "normals", "part_ids", "dirs", "scores", "w2a_idx", "w2a_dirs", "w2a_success")}
-        for pts, nrm, ids, dirs, scores in labelled_states(c0, gt, world, scanner, rng, config):
+        for pts, nrm, ids, dirs, scores in labelled_states(c0, gt, rng, config):
             out["xyz"].append((pts @ T_NS[:3, :3].T + T_NS[:3, 3]).astype(np.float32))
             out["normals"].append(nrm.astype(np.float32))
             out["part_ids"].append(ids.astype(np.int8))
@@ -68,28 +70,22 @@ def object_states(category: str, seed: int, config: InteractionDataConfig) -> di
     return arrays
 
 
-def labelled_states(c0, gt, world, scanner, rng: np.random.Generator, config: InteractionDataConfig) -> list[tuple]:
-    """The rest-state scan ``c0`` (world frame) and ``config.masked_states`` states the loop leaves after
-    reconstructing random sets of parts (their points out, the static interior their opening revealed in,
-    from the free-camera ``scanner``), each as FPS points, normals, part ids and rule-labelled directions
-    and scores (world frame)."""
+def labelled_states(c0, gt, rng: np.random.Generator, config: InteractionDataConfig) -> list[tuple]:
+    """The rest-state scan ``c0`` (world frame) and ``config.masked_states`` states the loop's map sees after
+    reconstructing random sets of parts (their points and seams out), each as FPS points, normals, part ids
+    and rule-labelled directions and scores (world frame). Built with the interior their openings revealed
+    added, as the loop's static cloud holds it, the states taught the map to stop where the loop's input,
+    which leaves it out, showed a gap in the front: after their doors, bench_full56's microwaves and ovens
+    kept 28-91 points above T_a on the panels beside the gap, and 0 with the interior in."""
     moving = [k for k, p in enumerate(gt.parts) if p.joint is not None and not p.behind]
     masks = [()] + [tuple(sorted(rng.choice(moving, size=rng.integers(1, len(moving) + 1), replace=False)))
                     for _ in range(config.masked_states if moving else 0)]
-    revealed = {}
-    for k in sorted({k for m in masks for k in m}):
-        context = world.diagram.CreateDefaultContext()
-        world.set_open_fractions(context, {gt.parts[k].name: 1.0})
-        ck = scanner.scan(context, rng).for_interaction
-        keep = ck.interior & (ck.part_ids == 0)  # P^2: newly seen static interior
-        revealed[k] = (ck.points[keep], ck.normals[keep], ck.part_ids[keep])
     joints = {k: (gt.parts[k].joint.type, gt.parts[k].joint.origin_world, gt.parts[k].joint.direction_world) for k in moving}
     states = []
     for masked in masks:
-        keep = ~np.isin(c0.part_ids, masked)
-        pts = np.concatenate([c0.points[keep]] + [revealed[k][0] for k in masked])
-        nrm = np.concatenate([c0.normals[keep]] + [revealed[k][1] for k in masked])
-        ids = np.concatenate([c0.part_ids[keep]] + [revealed[k][2] for k in masked])
+        on_part = np.isin(c0.part_ids, masked)
+        keep = ~on_part & off_seam(c0.points, c0.points[on_part])
+        pts, nrm, ids = c0.points[keep], c0.normals[keep], c0.part_ids[keep]
         ok = sealable(pts, nrm, ids)
         idx = farthest_point_indices(pts, config.n_points, rng)
         pts, nrm, ids, ok = pts[idx], nrm[idx], ids[idx], ok[idx]

@@ -1,12 +1,13 @@
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
 from drake_recon.cli import main
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import n_executed
-from perception.action_selection import SelectionConfig, best_candidate, hot_count, should_stop
+from perception.action_selection import PART_MASK_MARGIN, SelectionConfig, best_candidate, hot_count, should_stop
 from perception.backbone import BackboneConfig, PointBackbone, ball_query
 from perception.interaction_data import InteractionDataConfig, object_states
 from perception.interaction_net import InteractionNet, InteractionNetConfig
@@ -47,6 +48,15 @@ def test_labels_are_zero_on_the_static_body_and_when_masked(states):
     masked = states["scores"][1].astype(float)
     assert masked.max() == 0.0 and not np.isin(states["part_ids"][1], [1]).any()  # a one-door cabinet, door masked
     assert states["xyz"].min() > -0.05 and states["xyz"].max() < 1.05
+
+
+def test_a_masked_state_is_the_rest_scan_less_the_part_and_its_seam_as_the_loop_masks_it(states):
+    Ti = np.linalg.inv(states["T_NS"])
+    world = states["xyz"].astype(float) @ Ti[:3, :3].T + Ti[:3, 3]
+    door = world[0][states["part_ids"][0] == 1]
+    gap = cKDTree(door).query(world[1])[0]
+    assert gap.min() >= PART_MASK_MARGIN  # no seam left for a pull, nor the cabinet's inside that the door hid
+    assert cKDTree(world[0]).query(world[1])[0].max() < 0.05  # every point is the rest scan's (FPS draws differ)
 
 
 def test_backbone_gives_every_point_a_feature_and_ball_query_respects_the_radius():
