@@ -74,9 +74,9 @@ def labelled_states(c0, gt, rng: np.random.Generator, config: InteractionDataCon
     """The rest-state scan ``c0`` (world frame) and ``config.masked_states`` states the loop's map sees after
     reconstructing random sets of parts (their points and seams out), each as FPS points, normals, part ids
     and rule-labelled directions and scores (world frame). They held the interior the openings revealed until
-    stop 46, as the loop's static cloud does, but the loop's map input leaves it out: calibrated on such states,
-    T_a (0.40) left bench_full56's microwaves and oven 5 25-76 points above it on the panels beside a door's
-    gap after the door, and 3 more pulls where nothing moved; on these, T_a 0.45 stops there."""
+    stop 46, as the loop's static cloud does, but the loop's map input leaves it out. Calibrated on those, T_a
+    0.40 left bench_full56's two microwaves and oven 5 with 34-76 points above it beside the gap a door left:
+    4 pulls where nothing moved. Calibrated on these, 0.45 left 1."""
     moving = [k for k, p in enumerate(gt.parts) if p.joint is not None and not p.behind]
     masks = [()] + [tuple(sorted(rng.choice(moving, size=rng.integers(1, len(moving) + 1), replace=False)))
                     for _ in range(config.masked_states if moving else 0)]
