@@ -76,7 +76,7 @@ def labelled_states(c0, gt, rng: np.random.Generator, config: InteractionDataCon
     and rule-labelled directions and scores (world frame). They held the interior the openings revealed until
     stop 46, as the loop's static cloud does, but the loop's map input leaves it out. Calibrated on those, T_a
     0.40 left bench_full56's two microwaves and oven 5 with 34-76 points above it beside the gap a door left:
-    4 pulls where nothing moved. Calibrated on these, 0.45 left 1."""
+    4 pulls where nothing moved. Calibrated on these, 0.45 left 1 (bench_full58)."""
     moving = [k for k, p in enumerate(gt.parts) if p.joint is not None and not p.behind]
     masks = [()] + [tuple(sorted(rng.choice(moving, size=rng.integers(1, len(moving) + 1), replace=False)))
                     for _ in range(config.masked_states if moving else 0)]
