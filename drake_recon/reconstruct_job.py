@@ -200,7 +200,7 @@ def _resume(out: Path, truth: Truth, say) -> LoopState | None:
             f = r["fitted"]
             fit = FittedMotion(f["type"], np.asarray(f["origin"]), np.asarray(f["direction"]), f["range"], f["residual"], f["radius"])
             true_part = truth.gt.parts.index(truth.gt.part(r["opened_part"])) if r.get("opened_part") else None
-            state.parts.append(PartModel.load(it, r["part"], fit, r["completion"], true_part))
+            state.keep(PartModel.load(it, r["part"], fit, r["completion"], true_part))
     say(f"resuming after iteration {k - 1}: {len(state.parts)} parts so far")
     return state
 

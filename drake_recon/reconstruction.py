@@ -17,11 +17,11 @@ from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
 from drake_recon.evaluation import Truth
 from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _apply, _drop_near, _jsonable, execute, oracle_actions
-from drake_recon.metrics import mean_iou, n_executed, segmentation_accuracy
+from drake_recon.metrics import axis_errors, mean_iou, n_executed, segmentation_accuracy
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
 from perception.action_selection import best_candidate, hot_count, should_stop
-from perception.cloud_update import (FITTINGS_REACH, Cloud, door_fittings, labels_the_motion_allows, masked_exterior, opened_amount, part_cloud,
-                                     update_static)
+from perception.cloud_update import (FITTINGS_REACH, Cloud, door_fittings, labels_the_motion_allows, masked_exterior, merge, opened_amount,
+                                     outline_overlap, part_cloud, update_static)
 from perception.completion_net import CompletionNet
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
@@ -37,6 +37,11 @@ from planning.opening import OpeningConfig
 # The segmentation must find at least this many moving points in the static cloud (about 8,000) to call it a part:
 # the 30 of the network's 4,096 it counted before it labelled every point.
 MIN_MOVING_POINTS = 60
+# A new part is an earlier one seen again (``repeated_part``) when its joint is the earlier one's, within
+# REPEAT_ANGLE_DEG (and, revolute, its axis within REPEAT_AXIS_DISTANCE m of the other's line), and their outlines
+# across the motion share REPEAT_OUTLINE_SHARE: distinct drawers of bench_full56-58 shared none, bench_full57's drawer
+# pulled twice 0.54.
+REPEAT_ANGLE_DEG, REPEAT_AXIS_DISTANCE, REPEAT_OUTLINE_SHARE = 10.0, 0.05, 0.25
 
 
 @dc.dataclass
@@ -93,6 +98,28 @@ class LoopState:
     parts: list = dc.field(default_factory=list)  # PartModel
     iterations: list = dc.field(default_factory=list)  # each iteration's record
     object_q: dict = dc.field(default_factory=dict)  # the simulated object's joints at the end (to resume the world)
+
+    def keep(self, part: PartModel) -> None:
+        """A new part, or one seen again (``repeated_part``) in the place of its earlier model."""
+        names = [p.name for p in self.parts]
+        if part.name in names:
+            self.parts[names.index(part.name)] = part
+        else:
+            self.parts.append(part)
+
+
+def repeated_part(parts: list[PartModel], fit: FittedMotion, cloud: Cloud) -> int | None:
+    """The index of the earlier part that a new one (its rest ``cloud``, its ``fit``) is again, if any: a pull on
+    what the mask left of a part opens that part again (bench_full57's table 0 reconstructed a drawer twice)."""
+    for k, p in enumerate(parts):
+        if p.motion.type != fit.type:
+            continue
+        e = axis_errors(p.motion.origin, p.motion.direction, fit.origin, fit.direction, fit.type == "revolute", scale_norm=1e-2)
+        if e["angle_deg"] > REPEAT_ANGLE_DEG or e.get("E_mo_pos", 0.0) > REPEAT_AXIS_DISTANCE:  # E_mo_pos in m at this scale
+            continue
+        if outline_overlap(p.partial.points, cloud.points, fit.type, fit.origin, fit.direction) >= REPEAT_OUTLINE_SHARE:
+            return k
+    return None
 
 
 class Perception:
@@ -302,15 +329,23 @@ class Loop:
 
         # The part (loop step 8): P0 plus P1 moved back, completed with M, meshed.
         t0 = time.perf_counter()
-        name = f"part_{len(state.parts)}"
-        self.say(f"iter {k} | completion | {name} ({o.fit.type})")
         record["range_fitted"], record["range_from_scans"] = o.fit.range, fit.range
         if part >= 0:  # evaluation: the amount C1 truly stood open, rad or m as the joint
             record["range_error"] = abs(fit.range - (c1.joint_positions[opened] - self.gt.parts[part].joint.lower))
         merged = part_cloud(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
+        motion, again = fit, repeated_part(state.parts, fit, merged)
+        if again is None:
+            name = f"part_{len(state.parts)}"
+        else:  # one part seen twice: both pulls' points, and the fit that saw it open further (the twin's range)
+            earlier = state.parts[again]
+            name, merged = earlier.name, merge(earlier.partial, merged)
+            motion = max(earlier.motion, fit, key=lambda m: m.range)
+            record["repeats"] = name
+            self.say(f"iter {k} | {name} opened again: the mask had left some of it; its points from both pulls make one part")
+        self.say(f"iter {k} | completion | {name} ({motion.type})")
         # The normalised frame only scales and shifts the world's, so the scan normals carry over as they are.
-        completed_n, how = self.perception.complete(self.to_norm(merged.points), M, normals=merged.normals, true_part=part,
-                                                    to_norm=self.to_norm)
+        completed_n, how = self.perception.complete(self.to_norm(merged.points), self.motion_n(motion), normals=merged.normals,
+                                                    true_part=part, to_norm=self.to_norm)
         completed = self.to_world(completed_n)
         if not self.perception.oracle:  # the oracle's completion is the true surface already
             fittings = door_fittings(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range, merged)
@@ -321,17 +356,17 @@ class Loop:
         self.clock("completion", t0)
         t0 = time.perf_counter()
         self.say(f"iter {k} | meshing | {name} ({self.config.mesher})")
-        mesh = mesh_cloud(completed, self.config.mesher, panel=fit.type == "revolute")
+        mesh = mesh_cloud(completed, self.config.mesher, panel=motion.type == "revolute")
         self.clock("meshing", t0)
-        model = PartModel(name, fit, merged, completed, how, mesh, part if part >= 0 else None)
+        model = PartModel(name, motion, merged, completed, how, mesh, part if part >= 0 else None)
         model.save(iter_dir)
         completion_picture(self.to_norm(merged.points), completed_n, self.to_norm(self.truth.surfaces[part]) if part >= 0 else completed_n,
                            iter_dir / "completion.png", f"{name}: {how}")
-        state.parts.append(model)
+        state.keep(model)
         # The update (loop step 9): the part leaves the static cloud, what its opening revealed joins it.
         state.static = update_static(S, L0, C1, L1)
         state.exterior = masked_exterior(state.exterior, S, L0, merged)
-        record |= {"result": "reconstructed", "part": name, "fitted": fit.to_dict(), "completion": how,
+        record |= {"result": "reconstructed", "part": name, "fitted": motion.to_dict(), "completion": how,
                    "n_moving_start": n_moving, "static_points": len(state.static)}
         self.say(f"iter {k} | {name} reconstructed; the static cloud now holds {len(state.static)} points")
         return record

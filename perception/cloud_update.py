@@ -231,6 +231,24 @@ def door_fittings(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray
     return fuller.points[cKDTree(merged.points).query(fuller.points)[0] > VOXEL]
 
 
+def outline_overlap(a: np.ndarray, b: np.ndarray, joint_type: str, origin: np.ndarray, direction: np.ndarray) -> float:
+    """The share of the smaller of two parts' outlines (rest points ``a``, ``b``) that the other's covers, across
+    the motion of their joint: a drawer's front seen along its axis, a door's span along its hinge and out from
+    it. An outline is the box of the 5th to 95th percentiles, so that a few mislabelled points do not stretch it."""
+    d = np.asarray(direction, float) / np.linalg.norm(direction)
+
+    def across(p: np.ndarray) -> np.ndarray:
+        if joint_type == "revolute":
+            v = p - origin
+            t = v @ d
+            return np.column_stack([t, np.linalg.norm(v - np.outer(t, d), axis=1)])
+        return p @ np.linalg.svd(d[None])[2][1:].T
+
+    (la, ha), (lb, hb) = (np.percentile(across(p), [5, 95], axis=0) for p in (a, b))
+    shared = np.prod(np.clip(np.minimum(ha, hb) - np.maximum(la, lb), 0.0, None))
+    return float(shared / max(min(np.prod(ha - la), np.prod(hb - lb)), 1e-12))
+
+
 def _behind_outline(points: np.ndarray, front: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """Which points lie within the outline of a drawer's front seen along its axis (grown by
     REST_BOX_MARGIN): its box hides behind the front, which overlaps the walls around it."""

@@ -1,3 +1,4 @@
+import dataclasses as dc
 import json
 import shutil
 import xml.etree.ElementTree as ET
@@ -13,7 +14,7 @@ from drake_recon.interact_job import LoopConfig
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.objects.source import ObjectSource
 from drake_recon.reconstruct_job import reconstruct
-from drake_recon.reconstruction import ModelFiles, PartModel, ReconstructConfig
+from drake_recon.reconstruction import LoopState, ModelFiles, PartModel, ReconstructConfig, repeated_part
 from drake_recon.twin import check_twin, write_twin
 from perception.action_selection import SelectionConfig
 from perception.cloud_update import Cloud
@@ -22,6 +23,45 @@ from planning.motion_fit import FittedMotion
 REPORT_KEYS = {"A_action", "mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end", "E_comp_cd", "E_comp_emd", "E_recon_cd",
                "E_recon_emd", "E_mo_dir", "E_mo_pos", "interior_coverage", "twin_cd", "n_parts_true", "n_parts_found", "timing",
                "object_source", "object_scale", "object_pose_world"}
+
+
+def _slab(rng, lo, hi, n=800) -> np.ndarray:
+    return rng.uniform(lo, hi, (n, 3))
+
+
+def _part(name, joint_type, origin, direction, points) -> PartModel:
+    fit = FittedMotion(joint_type, np.asarray(origin, float), np.asarray(direction, float), 0.3, 0.0, np.inf)
+    return PartModel(name, fit, Cloud(points, np.zeros_like(points)), points, "test", trimesh.Trimesh(), None)
+
+
+def test_a_part_pulled_again_is_found_as_the_earlier_part_and_its_neighbours_are_not():
+    rng = np.random.default_rng(0)
+    x = np.array([1.0, 0.0, 0.0])
+    # A drawer's rest points (front at x 0.5, box behind it) seen first over y 0..0.4, then over y 0.2..0.6.
+    first = _part("part_0", "prismatic", [0.5, 0.2, 0.7], x, _slab(rng, [0.1, 0.0, 0.6], [0.5, 0.4, 0.75]))
+    neighbour = _part("part_1", "prismatic", [0.5, -0.3, 0.7], x, _slab(rng, [0.1, -0.6, 0.6], [0.5, -0.02, 0.75]))
+    again = _part("new", "prismatic", [0.5, 0.4, 0.7], x, _slab(rng, [0.1, 0.2, 0.6], [0.5, 0.6, 0.75]))
+    assert repeated_part([neighbour, first], again.motion, again.partial) == 1
+    assert repeated_part([neighbour], again.motion, again.partial) is None
+    turned = FittedMotion("prismatic", again.motion.origin, np.array([np.cos(0.5), np.sin(0.5), 0.0]), 0.3, 0.0, np.inf)
+    assert repeated_part([first], turned, again.partial) is None
+    hinged = FittedMotion("revolute", again.motion.origin, np.array([0.0, 0.0, 1.0]), 1.0, 0.0, 0.3)
+    assert repeated_part([first], hinged, again.partial) is None
+    # Doors on a vertical hinge at (0.5, 0): the lower one seen twice; an upper door on the same hinge line and
+    # one on a parallel hinge 0.8 m away are other parts.
+    z = np.array([0.0, 0.0, 1.0])
+    lower = _part("part_0", "revolute", [0.5, 0.0, 0.0], z, _slab(rng, [0.48, 0.0, 0.1], [0.5, 0.5, 0.8]))
+    upper = _part("part_1", "revolute", [0.5, 0.0, 1.0], z, _slab(rng, [0.48, 0.0, 0.9], [0.5, 0.5, 1.6]))
+    beside = _part("part_2", "revolute", [0.5, 0.8, 0.0], z, _slab(rng, [0.48, 0.3, 0.1], [0.5, 0.8, 0.8]))
+    door = _part("new", "revolute", [0.51, 0.01, 0.5], z, _slab(rng, [0.48, 0.0, 0.3], [0.5, 0.5, 0.8]))
+    assert repeated_part([upper, beside, lower], door.motion, door.partial) == 2
+    assert repeated_part([upper, beside], door.motion, door.partial) is None
+    # The loop keeps one model per part: the part seen again takes its earlier model's place.
+    state = LoopState(static=first.partial, exterior=first.partial, parts=[neighbour, first])
+    state.keep(dc.replace(again, name="part_0"))
+    assert [p.name for p in state.parts] == ["part_1", "part_0"] and state.parts[1].motion is again.motion
+    state.keep(dc.replace(again, name="part_2"))
+    assert [p.name for p in state.parts] == ["part_1", "part_0", "part_2"]
 
 
 def _true_model(truth: Truth, k: int, joint=None, shift=0.0) -> PartModel:
