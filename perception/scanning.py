@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 from pydrake.math import RigidTransform
+from scipy.ndimage import minimum_filter
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -382,13 +383,11 @@ class Scanner:
 def _through_slit(depth: np.ndarray) -> np.ndarray:
     """Pixels with a surface nearer by SLIT_DEPTH within SLIT_PX on both sides, along a row or a column."""
     far = depth - SLIT_DEPTH
-    padded = np.pad(depth, SLIT_PX, constant_values=np.inf)
-    h, w = depth.shape
+    before = np.r_[np.ones(SLIT_PX, bool), np.zeros(SLIT_PX + 1, bool)]  # the SLIT_PX pixels on one side, the pixel left out
     slit = np.zeros(depth.shape, bool)
-    for dv, du in ((0, 1), (1, 0)):
-        sides = [np.min([padded[SLIT_PX + s * j * dv:SLIT_PX + s * j * dv + h, SLIT_PX + s * j * du:SLIT_PX + s * j * du + w]
-                         for j in range(1, SLIT_PX + 1)], axis=0) < far for s in (-1, 1)]
-        slit |= sides[0] & sides[1]
+    for side in (before[None], before[:, None]):
+        near = [minimum_filter(depth, footprint=f, mode="constant", cval=np.inf) < far for f in (side, side[::-1, ::-1])]
+        slit |= near[0] & near[1]
     return slit
 
 
