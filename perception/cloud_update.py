@@ -231,6 +231,11 @@ def door_fittings(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray
     return fuller.points[cKDTree(merged.points).query(fuller.points)[0] > VOXEL]
 
 
+def _across_axes(direction: np.ndarray) -> np.ndarray:
+    """Two unit axes normal to ``direction`` (2, 3)."""
+    return np.linalg.svd(np.asarray(direction, float)[None] / np.linalg.norm(direction))[2][1:]
+
+
 def outline_overlap(a: np.ndarray, b: np.ndarray, joint_type: str, origin: np.ndarray, direction: np.ndarray) -> float:
     """The share of the smaller of two parts' outlines (rest points ``a``, ``b``) that the other's covers, across
     the motion of their joint: a drawer's front seen along its axis, a door's span along its hinge and out from
@@ -242,7 +247,7 @@ def outline_overlap(a: np.ndarray, b: np.ndarray, joint_type: str, origin: np.nd
             v = p - origin
             t = v @ d
             return np.column_stack([t, np.linalg.norm(v - np.outer(t, d), axis=1)])
-        return p @ np.linalg.svd(d[None])[2][1:].T
+        return p @ _across_axes(d).T
 
     (la, ha), (lb, hb) = (np.percentile(across(p), [5, 95], axis=0) for p in (a, b))
     shared = np.prod(np.clip(np.minimum(ha, hb) - np.maximum(la, lb), 0.0, None))
@@ -252,6 +257,6 @@ def outline_overlap(a: np.ndarray, b: np.ndarray, joint_type: str, origin: np.nd
 def _behind_outline(points: np.ndarray, front: np.ndarray, direction: np.ndarray) -> np.ndarray:
     """Which points lie within the outline of a drawer's front seen along its axis (grown by
     REST_BOX_MARGIN): its box hides behind the front, which overlaps the walls around it."""
-    across = np.linalg.svd(np.asarray(direction, float)[None] / np.linalg.norm(direction))[2][1:]  # two axes normal to it
+    across = _across_axes(direction)
     uv, uv0 = points @ across.T, front @ across.T
     return np.all((uv >= uv0.min(0) - REST_BOX_MARGIN) & (uv <= uv0.max(0) + REST_BOX_MARGIN), axis=1)
