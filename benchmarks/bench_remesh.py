@@ -2,8 +2,9 @@
 
 The loop's meshes feed nothing the robot decides, so the clouds each network run saved
 (`iter_K/part_N.npz`, `body/body.npz`: merged and completed) are all a meshing change needs:
-minutes instead of a bench's hour. Prints E_recon CD (x1e3) and interior coverage per run
-and their means for every mesher asked, beside the run's own report and the paper's figure.
+minutes instead of a bench's hour. The body's walls become plates as the loop makes them
+(`as_plates`, from its scanned cloud). Prints E_recon CD (x1e3), EMD (x1e2) and interior coverage
+per run and their means for every mesher asked, beside the run's own report and the paper's figures.
 Run:
     .venv/bin/python benchmarks/bench_remesh.py runs/bench_full30 [--mesher undc ball_pivoting]
 """
@@ -20,7 +21,11 @@ from drake_recon.bench_full import network_runs, saved_part
 from drake_recon.errors import InputError
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.reconstruct_job import run_truth
-from perception.meshing import DEFAULT_MESHER, MESHERS, mesh_cloud
+from perception.interaction_data import scan_frame
+from perception.meshing import DEFAULT_MESHER, MESHERS, as_plates, mesh_cloud
+from perception.scanning import Scan
+
+FIGURES = ("E_recon_cd", "E_recon_emd", "interior_coverage")
 
 
 def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, np.ndarray, int, bool]]:
@@ -37,18 +42,23 @@ def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, np.ndarr
 def score(run: Path, report: dict, meshers: list[str]) -> dict:
     truth = run_truth(run)
     items = clouds(run, truth.gt, report)
+    static = np.load(run / "body" / "body.npz")  # the static cloud the body was completed from
+    T_NS = scan_frame(Scan.load(run / "c0" / "scan.npz").points)  # the loop's normalisation, from its own C0
     out = {}
     for mesher in meshers:
         meshes, errors = [], []
-        for k, (_, completed, part, panel) in enumerate(items):
+        for k, (name, completed, part, panel) in enumerate(items):
             truth.rng = np.random.default_rng(k)  # the same truth draws for every mesher
             try:
-                meshes.append(mesh_cloud(completed, mesher, panel=panel))
+                mesh = mesh_cloud(completed, mesher, panel=panel)
             except InputError:  # that mesher made nothing of this cloud: it scores as missing
                 continue
-            errors.append(truth.surface_errors(part, None, meshes[-1])["E_recon_cd"])
-        out[mesher] = {"E_recon_cd": float(np.mean(errors)) if errors else float("nan"),
-                       "interior_coverage": truth.interior_coverage(meshes), "parts_meshed": f"{len(meshes)}/{len(items)}"}
+            if name == "body":
+                mesh = as_plates(mesh, static["partial_points"], static["partial_normals"], completed, T_NS)[0]
+            meshes.append(mesh)
+            errors.append(truth.surface_errors(part, None, meshes[-1]))
+        out[mesher] = {k: float(np.mean([e[k] for e in errors])) if errors else float("nan") for k in FIGURES[:2]}
+        out[mesher] |= {"interior_coverage": truth.interior_coverage(meshes), "parts_meshed": f"{len(meshes)}/{len(items)}"}
     return out
 
 
@@ -65,12 +75,11 @@ if __name__ == "__main__":
     for i, run in enumerate(runs):
         print(f"[remesh] {i + 1}/{len(runs)} {run.name}", file=sys.stderr, flush=True)
         report = json.loads((run / "report.json").read_text())
-        rows[run.name] = {"bench": {k: report[k] for k in ("E_recon_cd", "interior_coverage")}, **score(run, report, args.mesher)}
-    print(f"{'run':<24}" + "".join(f"{m + ' E_recon / coverage':>34}" for m in ["bench"] + args.mesher))
-    for name, r in rows.items():
-        print(f"{name:<24}" + "".join(f"{r[m]['E_recon_cd']:>25.3f} / {r[m]['interior_coverage']:.3f}" for m in ["bench"] + args.mesher))
-    print(f"{'mean':<24}" + "".join(f"{np.mean([r[m]['E_recon_cd'] for r in rows.values()]):>25.3f} / "
-                                    f"{np.mean([r[m]['interior_coverage'] for r in rows.values()]):.3f}" for m in ["bench"] + args.mesher))
-    print(f"paper: E_recon CD {PAPER_COMPLETION['E_recon_cd']} (x1e3); targets E_recon <= {COMPLETION_TARGETS['E_recon_cd']}, "
-          "interior coverage >= 0.9")
+        rows[run.name] = {"bench": {k: report[k] for k in FIGURES}, **score(run, report, args.mesher)}
+    print(f"{'run':<24}" + "".join(f"{m + ' CD / EMD / coverage':>36}" for m in ["bench"] + args.mesher))
+    for name, r in [*rows.items(), ("mean", {m: {k: np.mean([r[m][k] for r in rows.values()]) for k in FIGURES} for m in ["bench"] + args.mesher})]:
+        print(f"{name:<24}" + "".join(f"{r[m]['E_recon_cd']:>20.3f} / {r[m]['E_recon_emd']:.3f} / {r[m]['interior_coverage']:.3f}"
+                                      for m in ["bench"] + args.mesher))
+    print(f"paper: E_recon CD {PAPER_COMPLETION['E_recon_cd']} (x1e3), EMD {PAPER_COMPLETION['E_recon_emd']} (x1e2); "
+          f"targets E_recon CD <= {COMPLETION_TARGETS['E_recon_cd']}, EMD <= {COMPLETION_TARGETS['E_recon_emd']}, interior coverage >= 0.9")
     print(f"reproduce: .venv/bin/python benchmarks/bench_remesh.py {args.bench} --mesher {' '.join(args.mesher)}", file=sys.stderr)

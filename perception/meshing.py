@@ -94,6 +94,9 @@ PLATE_NEIGHBOURS = 32  # scanned points looked at for each mesh face's plane
 # of the thickness: a copy with no completed point this near lies where the network put no material (past a thin
 # shelf's or a rim's back); on bench_full48's bodies 0.7 kept most of the coverage at a lower CD and EMD than none.
 PLATE_SUPPORT = 0.7
+# of the thickness: a mesh face this near a copy's place is the wall's other face already, and takes the copy's plane.
+# A copy beside it (left out only within 0.15) cost 14 training objects' bodies 0.6 of EMD (x1e2) for 0.012 of coverage.
+PLATE_STAND_IN = 1 / 3
 
 
 def wall_thickness(points: np.ndarray, normals: np.ndarray) -> float | None:
@@ -115,10 +118,11 @@ def wall_thickness(points: np.ndarray, normals: np.ndarray) -> float | None:
 def as_plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, completed: np.ndarray, T_N: np.ndarray) -> tuple[trimesh.Trimesh, str]:
     """A static body's ``mesh`` with its walls given their scanned faces and thickness: a mesh face with scanned
     points of its plane nearby (``points``, ``normals`` facing out; the mesh's frame) moves onto them, and a copy of it
-    goes the measured wall thickness behind them, or onto the opposite face where the scans saw both; faces no scan
-    saw stay. A copy is left out where the mesh already has it (a face within a third of the thickness) and where the
-    ``completed`` cloud the mesh was made from has no point near it. ``T_N`` (4x4) takes the mesh's frame to the
-    object's normalised frame, in whose units the walls are measured. Says what it did."""
+    goes the measured wall thickness behind them, or onto the opposite face where the scans saw both. A copy is left
+    out where the mesh already has it (a face within a third of the thickness, which then moves onto the copy's plane)
+    and where the ``completed`` cloud the mesh was made from has no point near it; other faces no scan saw stay.
+    ``T_N`` (4x4) takes the mesh's frame to the object's normalised frame, in whose units the walls are measured.
+    Says what it did."""
     R = T_N[:3, :3]
     normals = np.asarray(normals, float) @ R.T
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
@@ -132,26 +136,36 @@ def _plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, comp
     if t is None:
         return mesh, "one sheet a wall (too few walls seen from both sides to measure their thickness)"
     n, c = mesh.face_normals, mesh.triangles_center
-    d, idx = cKDTree(points).query(c, min(PLATE_NEIGHBOURS, len(points)), distance_upper_bound=PLATE_REACH)
-    near = np.isfinite(d)
-    idx = np.where(near, idx, 0)
-    facing = np.einsum("fkd,fd->fk", normals[idx], n)
-    height = np.einsum("fkd,fd->fk", points[idx] - c[:, None], n)
-    front, back = near & (facing > PLATE_ALIGN), near & (facing < -PLATE_ALIGN)
-    h_front, h_back = (np.ma.median(np.ma.masked_array(height, ~g), 1).filled(np.nan) for g in (front, back))  # NaN: none
+    h_front, h_back = _heights(c, n, points, normals, PLATE_REACH, lambda cos: cos > PLATE_ALIGN, lambda cos: cos < -PLATE_ALIGN)
     h_front, h_back = (np.where(np.abs(h) < PLATE_SNAP * t, h, np.nan) for h in (h_front, h_back))
     # The face's plane: its front's (normal along n) if seen, else its back's; the copy lies behind it.
     onto = np.where(np.isfinite(h_front), h_front, h_back)
     behind = np.where(np.isfinite(h_front), np.where(np.isfinite(h_back), h_back, h_front - t), h_back + t)
     seen = np.isfinite(onto)
     target = c + np.nan_to_num(behind)[:, None] * n
-    absent = cKDTree(surface_samples(mesh, int(np.clip(mesh.area / (t / 6) ** 2, 1000, 500_000)))).query(target)[0] > t / 3
+    absent = cKDTree(surface_samples(mesh, int(np.clip(mesh.area / (t / 6) ** 2, 1000, 500_000)))).query(target)[0] > PLATE_STAND_IN * t
     supported = cKDTree(completed).query(target)[0] < PLATE_SUPPORT * t
     copy = seen & absent & supported
-    first = _displaced(mesh, np.nan_to_num(onto)[:, None] * n, np.ones(len(n), bool))
+    skipped = seen & ~absent
+    stand_in = np.where(seen, np.nan, _heights(c, n, target[skipped], n[skipped], PLATE_STAND_IN * t, lambda cos: np.abs(cos) > PLATE_ALIGN)[0])
+    first = _displaced(mesh, np.nan_to_num(np.where(seen, onto, stand_in))[:, None] * n, np.ones(len(n), bool))
     second = _displaced(mesh, np.nan_to_num(behind)[:, None] * n, copy)
-    return (trimesh.util.concatenate([first, second]),
-            f"walls as plates {t:.3f} thick (normalised): {seen.mean():.0%} of the faces on their scanned plane, {copy.mean():.0%} given a second face")
+    how = (f"walls as plates {t:.3f} thick (normalised): {seen.mean():.0%} of the faces on their scanned plane, {copy.mean():.0%} "
+           f"given a second face, {np.isfinite(stand_in).mean():.0%} moved onto the second face they stand in for")
+    return trimesh.util.concatenate([first, second]), how
+
+
+def _heights(centres: np.ndarray, normals: np.ndarray, points: np.ndarray, point_normals: np.ndarray, reach: float, *facings) -> list[np.ndarray]:
+    """Per face (``centres``, ``normals``) and per test in ``facings`` (of the cosine between a point's normal and the
+    face's), the median height along the face's normal of the ``points`` within ``reach`` that pass it; NaN: none."""
+    if not len(points):
+        return [np.full(len(centres), np.nan) for _ in facings]
+    d, idx = cKDTree(points).query(centres, min(PLATE_NEIGHBOURS, len(points)), distance_upper_bound=reach)
+    near = np.isfinite(d)
+    idx = np.where(near, idx, 0)
+    cos = np.einsum("fkd,fd->fk", point_normals[idx], normals)
+    height = np.einsum("fkd,fd->fk", points[idx] - centres[:, None], normals)
+    return [np.ma.median(np.ma.masked_array(height, ~(near & f(cos))), 1).filled(np.nan) for f in facings]
 
 
 def _displaced(mesh: trimesh.Trimesh, face_shift: np.ndarray, keep: np.ndarray) -> trimesh.Trimesh:

@@ -117,3 +117,20 @@ def test_a_wall_meshed_as_one_sheet_gets_its_two_scanned_faces_back():
     # Where the completion put no material behind the scanned face, no second face is made.
     alone, how = as_plates(mid, points, normals, band[band[:, 0] > 0.008], np.eye(4))
     assert len(alone.faces) == len(mid.faces) and "0% given a second face" in how
+
+
+def test_a_sheet_standing_in_for_a_walls_other_face_moves_onto_it():
+    t = 0.03  # a fridge's wall, normalised: its front's scans lie beyond the inner sheet's reach
+    rng = np.random.default_rng(1)
+    front = np.column_stack([np.full(3000, t / 2), rng.uniform(-0.3, 0.3, (3000, 2))])
+    back = np.column_stack([np.full(600, -t / 2), rng.uniform(-0.3, 0.3, 600), rng.uniform(-0.3, 0.0, 600)])  # seen below z = 0 only
+    points = np.concatenate([front, back]) + rng.normal(0, 0.001, (3600, 3))
+    normals = np.repeat([[1.0, 0, 0], [-1.0, 0, 0]], [3000, 600], axis=0)
+    # The mesher's two sheets: one on the front, one 0.006 short of the inner face.
+    mesh = trimesh.util.concatenate([_sheet(t / 2), _sheet(-t / 2 + 0.006)])
+    band = np.column_stack([rng.uniform(-t / 2, t / 2, 5000), rng.uniform(-0.3, 0.3, (5000, 2))])
+    plated, how = as_plates(mesh, points, normals, band, np.eye(4))
+    assert len(plated.faces) == len(mesh.faces), how  # no copy beside a face the mesh has
+    inner = plated.vertices[len(_sheet(t / 2).vertices):]
+    assert np.abs(inner[:, 0] + t / 2).max() < 0.003, how  # on the inner face, seen there or not
+    assert "25% moved onto the second face they stand in for" in how  # the half no scan saw from behind
