@@ -25,7 +25,8 @@ from perception.interaction_data import scan_frame
 from perception.meshing import DEFAULT_MESHER, MESHERS, as_plates, mesh_cloud
 from perception.scanning import Scan
 
-FIGURES = ("E_recon_cd", "E_recon_emd", "interior_coverage")
+SURFACE = ("E_recon_cd", "E_recon_emd")  # a mean over the body and the parts
+FIGURES = (*SURFACE, "interior_coverage")
 
 
 def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, np.ndarray, int, bool]]:
@@ -57,7 +58,7 @@ def score(run: Path, report: dict, meshers: list[str]) -> dict:
                 mesh = as_plates(mesh, static["partial_points"], static["partial_normals"], completed, T_NS)[0]
             meshes.append(mesh)
             errors.append(truth.surface_errors(part, None, meshes[-1]))
-        out[mesher] = {k: float(np.mean([e[k] for e in errors])) if errors else float("nan") for k in FIGURES[:2]}
+        out[mesher] = {f: float(np.mean([e[f] for e in errors])) if errors else float("nan") for f in SURFACE}
         out[mesher] |= {"interior_coverage": truth.interior_coverage(meshes), "parts_meshed": f"{len(meshes)}/{len(items)}"}
     return out
 
