@@ -29,11 +29,11 @@ SURFACE = ("E_recon_cd", "E_recon_emd")  # a mean over the body and the parts
 FIGURES = (*SURFACE, "interior_coverage")
 
 
-def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, np.ndarray, int, bool]]:
-    """(name, completed cloud in the world frame, true part, a panel: revolute) of the body and every reconstructed part."""
+def clouds(run: Path, gt: GroundTruth, report: dict, body: dict) -> list[tuple[str, np.ndarray, int, bool]]:
+    """(name, completed cloud in the world frame, true part, a panel: revolute) of the body (its saved ``body.npz``)
+    and every reconstructed part."""
     names = [p.name for p in gt.parts]
-    body = gt.body_index
-    out = [("body", np.load(run / "body" / "body.npz")["completed"], body, False)]
+    out = [("body", body["completed"], gt.body_index, False)]
     for part in report["parts"]:
         out.append((part["name"], np.load(saved_part(run, part["name"], ".npz"))["completed"], names.index(part["true_part"]),
                     part["fitted"]["type"] == "revolute"))
@@ -42,8 +42,8 @@ def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, np.ndarr
 
 def score(run: Path, report: dict, meshers: list[str]) -> dict:
     truth = run_truth(run)
-    items = clouds(run, truth.gt, report)
-    static = np.load(run / "body" / "body.npz")  # the static cloud the body was completed from
+    static = np.load(run / "body" / "body.npz")  # the static cloud the body was completed from, and its completion
+    items = clouds(run, truth.gt, report, static)
     T_NS = scan_frame(Scan.load(run / "c0" / "scan.npz").points)  # the loop's normalisation, from its own C0
     out = {}
     for mesher in meshers:

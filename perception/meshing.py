@@ -146,8 +146,8 @@ def _plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, comp
     absent = cKDTree(surface_samples(mesh, int(np.clip(mesh.area / (t / 6) ** 2, 1000, 500_000)))).query(target)[0] > PLATE_STAND_IN * t
     supported = cKDTree(completed).query(target)[0] < PLATE_SUPPORT * t
     copy = seen & absent & supported
-    skipped = seen & ~absent
-    stand_in = np.where(seen, np.nan, _heights(c, n, target[skipped], n[skipped], PLATE_STAND_IN * t, lambda cos: np.abs(cos) > PLATE_ALIGN)[0])
+    skipped, stand_in = seen & ~absent, np.full(len(n), np.nan)
+    stand_in[~seen] = _heights(c[~seen], n[~seen], target[skipped], n[skipped], PLATE_STAND_IN * t, lambda cos: np.abs(cos) > PLATE_ALIGN)[0]
     first = _displaced(mesh, np.nan_to_num(np.where(seen, onto, stand_in))[:, None] * n, np.ones(len(n), bool))
     second = _displaced(mesh, np.nan_to_num(behind)[:, None] * n, copy)
     how = (f"walls as plates {t:.3f} thick (normalised): {seen.mean():.0%} of the faces on their scanned plane, {copy.mean():.0%} "
