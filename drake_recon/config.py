@@ -61,6 +61,12 @@ class ScanConfig:
     first_view_distance: float = 2.6  # m from the object's placement, in front: the first look, where the robot starts
     first_view_height: float = 1.1  # m; about the Fetch head with the torso half up
     side_view_azimuth_deg: float = 45.0  # the two side views, either side of the front
+    # A lifted part's opening faces up, which the front and side views see at a grazing angle (a trash can's bin: a
+    # tenth of what its open lid reveals): its opened state takes one more view from above the object's front edge,
+    # as high as the Fetch head reaches (1.06 m plus the torso's 0.386) and as near as its base stands off the front.
+    look_in_height: float = 1.4  # m
+    look_in_standoff: float = 0.25  # m in front of the object's front face
+    look_in_depth: float = 0.15  # m below the object's top, where the view aims
     view_margin: float = 1.35  # the front and side views' distance: the estimated box fills 1/margin of the view
     # The front view taken as near as view_margin allows, after a first look from where the robot stands (the
     # interaction network still takes the look's scan). Off: on the full bench it lost more than it gained (README, stop 39).

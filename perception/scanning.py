@@ -274,6 +274,18 @@ class Scanner:
             views.append(look_at(eye, center))
         return views
 
+    def look_in_view(self, points: np.ndarray, X_front: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where a view down into the top of the box around ``points`` (a rest scan) stands, above the box's face
+        toward ``X_front``, and the point it aims at."""
+        c = self.config
+        lo, hi = points.min(0), points.max(0)
+        center = (lo + hi) / 2
+        toward = (X_front[:3, 3] - center) * np.array([1.0, 1.0, 0.0])
+        toward /= np.linalg.norm(toward)
+        eye = center + (np.max((points - center) @ toward) + c.look_in_standoff) * toward
+        eye[2] = c.look_in_height
+        return eye, np.array([center[0], center[1], hi[2] - c.look_in_depth])
+
     def scan(self, context, rng: np.random.Generator, n_points: int | None = None) -> Scan:
         c = self.config
         n_points = n_points or c.n_points

@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from drake_recon.config import PAPER
 from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer
-from drake_recon.robot import ARM_JOINTS, BASE_JOINTS, READY_ARM, TORSO_JOINT, TUCKED_ARM
+from drake_recon.robot import ARM_JOINTS, BASE_JOINTS, HEAD_JOINTS, READY_ARM, TORSO_JOINT, TUCKED_ARM
 from drake_recon.world import World
 from perception.cloud_update import open3d_cloud
 from perception.sampling import farthest_point_indices
@@ -38,6 +38,7 @@ WINDOW = 10  # ticks over which the cup's motion is measured to steer the pull
 GUARD_TICKS = 15  # the force guard acts on the median force over this many ticks
 MAX_SHIFT, MAX_YAW_DEG = 0.3, 5.0  # m, deg: far beyond the odometry's 3 cm and 1 degree (several sigma, about the world origin)
 ICP_ITERATIONS = 30  # at most, Gauss-Newton steps per correspondence distance (each stops once a step is under 1e-4)
+HEAD_TOLERANCE, HEAD_PATIENCE = 0.02, 2.0  # rad, s: a view is taken once the head stands this near its aim, or after this
 # Every COARSE_STRIDE-th source point is used while the correspondence distance exceeds COARSE_UNTIL (m): a
 # neighbour query's cost grows with its bound, and the coarse stages only bring the cloud within the fine ones' reach.
 COARSE_STRIDE, COARSE_UNTIL = 3, 0.015
@@ -449,11 +450,22 @@ class Executive:
         self.settle(0.6)
         return True
 
-    def rescan_object(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None, n_points: int | None = None) -> Scan:
+    def settle_head(self) -> None:
+        """Hold until the head stands within HEAD_TOLERANCE of its aim (HEAD_PATIENCE at most): the tilt's effort
+        limit over its damping holds it to about 0.7 rad/s, and a look 60 degrees down into a bin is still turning
+        after the 0.6 s that level views wait (one was taken 24 degrees down)."""
+        head = [self.scene.idx[j] for j in HEAD_JOINTS]
+        t0 = self.now()
+        while np.max(np.abs(self.q()[head] - self.q_ref[head])) > HEAD_TOLERANCE and self.now() - t0 < HEAD_PATIENCE:
+            self.settle(TICK)
+
+    def rescan_object(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None, n_points: int | None = None,
+                      look_in: bool = False) -> Scan:
         """A scan of the object's current state taken like C0: from C0's first viewpoint, then the two
-        side views, registered to C0 so that both scans share a frame. ``moved`` marks the points that
-        may lie on the part just moved (``motion_fit.disturbed``): they differ between the states and
-        stay out of the registration (with them, an open fridge door turned the scan by degrees)."""
+        side views (and with ``look_in`` one from above, ``Scanner.look_in_view``), registered to C0 so that
+        both scans share a frame. ``moved`` marks the points that may lie on the part just moved
+        (``motion_fit.disturbed``): they differ between the states and stay out of the registration (with
+        them, an open fridge door turned the scan by degrees)."""
         eye, target = c0.camera_poses[0][:3, 3], (c0.points.min(0) + c0.points.max(0)) / 2
         # The planner's object is closed, but the part just pulled stands open beside the arm: back
         # straight away from it, fold the arm, drive straight out from the object's front to the
@@ -469,7 +481,7 @@ class Executive:
         if not self.drive_to_view(eye, target):
             raise InputError("no collision-free way back to the first viewpoint for the scan of the opened state")
         self.localise(c0, moved)
-        return self.scan_object(n_points, look=False, c0=c0, moved=moved)
+        return self.scan_object(n_points, look=False, c0=c0, moved=moved, look_in=look_in)
 
     def backed_off(self, q: np.ndarray, fold: bool = False) -> np.ndarray:
         """``q`` with the base moved BACK_OFF straight away from what the cup faces, the arm folded or as it is."""
@@ -506,11 +518,11 @@ class Executive:
         return points[keep]
 
     def scan_object(self, n_points: int | None = None, look: bool = True, c0: Scan | None = None,
-                    moved: Callable[[np.ndarray], np.ndarray] | None = None) -> Scan:
+                    moved: Callable[[np.ndarray], np.ndarray] | None = None, look_in: bool = False) -> Scan:
         """The paper's three-view scan with the head camera: from where the robot stands, then
         from the two front sides of the box it estimates; later views are registered to the first. In a
         scan of an opened state (``c0`` given, ``moved`` marking where the part moved) the views are
-        then brought into C0's frame (``registered_to``)."""
+        then brought into C0's frame (``registered_to``); ``look_in`` adds the view down into C0's box."""
         if look:
             self.look_at(self.world.X_WO[:3, 3] + np.array([0.0, 0.0, 0.6]))
             self.settle(0.6)
@@ -531,7 +543,11 @@ class Executive:
         side = [_moved_view(v, register(v.points, front.points)) for v in side]
         if c0 is None:
             return self.scanner.fused_rest_scan(self.context, first_look, front, side, self.rng, n_points)
-        return self.scanner.fuse(self.context, self.registered_to(c0, moved, [front, *side]), self.rng, n_points)
+        views = self.registered_to(c0, moved, [front, *side])
+        if look_in and self.drive_to_view(*self.scanner.look_in_view(c0.points, c0.camera_poses[0])):
+            self.settle_head()
+            views.append(self.looked_in(self.capture(), views, c0, moved))
+        return self.scanner.fuse(self.context, views, self.rng, n_points)
 
     def registered_to(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None, views: list[View]) -> list[View]:
         """The views of an opened state (the first, then the side views registered to it), each brought into
@@ -569,6 +585,20 @@ class Executive:
         T = _rounds(lambda T: register(_apply(T, p), target, source_normals=n @ T[:3, :3].T, target_normals=target_normals,
                                        hold_weak=True))
         return [_moved_view(view, T_view) for view, T_view in zip(views, [T @ T0, *Ts])]
+
+    def looked_in(self, view: View, placed: list[View], c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None) -> View:
+        """A look-in view brought into C0's frame: onto what C0 saw and the ``placed`` views of the same opened state,
+        which saw its open part and the upper inside too. Of C0 alone it sees little but the moved lid and the
+        hidden inside: on its own it went 10 mm off, against the others' 2."""
+        thin = np.asarray(open3d_cloud(view.points).voxel_down_sample(REGISTER_VOXEL).points)
+        normals = normals_toward(thin, view.X_WC[:3, 3], NORMAL_KNN)
+        others = [np.asarray(open3d_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points) for v in placed]
+        target = np.concatenate([_unmoved(c0.points, moved), *others])
+        target_normals = np.concatenate([_unmoved(c0.normals, moved, c0.points),
+                                         *(normals_toward(p, v.X_WC[:3, 3], NORMAL_KNN) for p, v in zip(others, placed))])
+        T = _rounds(lambda T: register(_apply(T, thin), target, source_normals=normals @ T[:3, :3].T, target_normals=target_normals,
+                                       prior_sigma=self.drift_sigma, pivot=self.q()[self.base]))
+        return _moved_view(view, T)
 
     def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
         """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief."""

@@ -11,12 +11,14 @@ import dataclasses as dc
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
 from drake_recon.config import PAPER
 
 PRISMATIC_CLEAR = 0.015  # m; a drawer's points stand this far in front of where the cup first held it once it moved
 CIRCLE_GAIN = 0.25  # the circle's residual must be below this share of the line's (a 28 cm drawer pull that bowed
 # 9 mm passed at 0.5; door arcs of 20 degrees measure below 0.15)
+LIFTED_COS = 0.5  # a part lifted when the contact's travel stood within 60 degrees of straight up
 
 
 @dc.dataclass
@@ -111,3 +113,12 @@ def disturbed(fit: FittedMotion, start: np.ndarray, points: np.ndarray, margin: 
     phi = np.arctan2(np.cross(u0, v) @ a, v @ u0)
     m = np.deg2rad(margin_deg)
     return (r < 1.3 * r_c + margin) & (phi > -m) & (phi < fit.range + m)
+
+
+def lifted(fit: FittedMotion, start: np.ndarray) -> bool:
+    """Whether the fitted motion carried the contact ``start`` mostly upward: a lid's free edge, whose
+    opening then faces up (a side door's and a drawer's travel is level, a bottom-hinged door's goes down)."""
+    a = fit.direction / np.linalg.norm(fit.direction)
+    w0 = np.asarray(start, float) - fit.origin
+    travel = fit.range * a if fit.type == "prismatic" else Rotation.from_rotvec(fit.range * a).apply(w0) - w0
+    return bool(travel[2] > LIFTED_COS * np.linalg.norm(travel))

@@ -83,3 +83,18 @@ def test_the_opening_path_continues_the_fitted_arc_and_line_chunk_by_chunk():
     points, tangents, last = opening_path(drawer, np.array([0.25, 0, 0.5]), config)
     assert last and len(points) == 3 and np.allclose(points[-1], [0.295, 0, 0.5]) and np.allclose(tangents, [1.0, 0, 0])
     assert not len(opening_path(dc.replace(drawer, range=0.3), np.zeros(3), config)[0])
+
+
+def test_only_a_lid_lifts_the_contact():
+    from planning.motion_fit import FittedMotion, lifted
+
+    # A trash can's lid hinged along its back top edge, the cup at its front edge, opened 80 degrees.
+    lid = FittedMotion("revolute", np.array([-0.2, 0.0, 0.6]), np.array([0.0, -1.0, 0.0]), np.deg2rad(80), 0.0, 0.4)
+    assert lifted(lid, np.array([0.2, 0.0, 0.62]))
+    side_door = FittedMotion("revolute", np.array([0.3, -0.3, 0.5]), np.array([0.0, 0.0, 1.0]), np.deg2rad(90), 0.0, 0.5)
+    assert not lifted(side_door, np.array([0.3, 0.2, 0.8]))
+    # An oven's door hinged along its bottom front edge, the cup at its top: the contact swings out and down.
+    bottom_door = FittedMotion("revolute", np.array([0.3, 0.0, 0.1]), np.array([0.0, 1.0, 0.0]), np.deg2rad(80), 0.0, 0.5)
+    assert not lifted(bottom_door, np.array([0.32, 0.0, 0.6]))
+    drawer = FittedMotion("prismatic", np.zeros(3), np.array([1.0, 0.0, 0.0]), 0.3, 0.0, np.inf)
+    assert not lifted(drawer, np.array([0.3, 0.0, 0.5]))

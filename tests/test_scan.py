@@ -8,7 +8,7 @@ from conftest import scan_with
 from drake_recon.errors import InputError
 from drake_recon.objects.categories import CATEGORIES
 from drake_recon.world import Scenario, build_world
-from perception.scanning import SLIT_PX, Scan, Scanner, View, _through_slit, view_error_mm
+from perception.scanning import SLIT_PX, Scan, Scanner, View, _through_slit, look_at, view_error_mm
 
 SCAN_CASES = [(c, 0) for c in CATEGORIES] + [(c, 1) for c in ("storage", "table", "refrigerator")]
 
@@ -212,3 +212,26 @@ def test_the_near_front_view_stands_as_near_as_the_box_allows_and_no_farther_tha
     back = Scan.load(tmp_path / "scan.npz")
     np.testing.assert_array_equal(back.first_look.points, scan.first_look.points)
     assert back.first_look.first_look is None
+
+
+def test_the_look_in_view_sees_an_open_bins_floor_that_the_three_views_miss(scanner_of):
+    scanner = scanner_of("trashcan", 0)
+    c = scanner.config
+    context = scanner.world.diagram.CreateDefaultContext()
+    rest = scanner.render(context, scanner.front_view(), np.random.default_rng(0))
+    eye, target = scanner.look_in_view(rest.points, rest.X_WC)
+    front = np.max(rest.points[:, 0])  # the can faces +x, toward the robot
+    assert eye[2] == c.look_in_height and eye[0] == pytest.approx(front + c.look_in_standoff, abs=0.005)
+    assert target[2] == pytest.approx(rest.points[:, 2].max() - c.look_in_depth)
+    scanner.world.set_open_fractions(context, {"lid_0": 1.0})
+    rng = np.random.default_rng(1)
+    look = scanner.render(context, scanner.front_view(), rng)
+    three = [look] + [scanner.render(context, X, rng) for X in scanner.side_views(look.points, look.X_WC)]
+    body = scanner.world.gt.body_index
+
+    def floor_points(view: View) -> int:  # the bin's floor, inside its walls and the liner's
+        p = view.clean[view.part_ids == body]
+        return int(np.count_nonzero((p[:, 2] < 0.03) & (np.abs(p[:, 1]) < 0.1) & (np.abs(p[:, 0]) < 0.1)))
+
+    assert sum(floor_points(v) for v in three) < 20
+    assert floor_points(scanner.render(context, look_at(eye, target), rng)) > 500  # 926
