@@ -262,10 +262,10 @@ class Loop:
         scans: list[Scan] = []
 
         def scan_opened(o: Outcome) -> Scan | None:
-            self.say(f"iter {k} | scan | C1 of the opened state")
+            look_in = lifted(o.fit, action.point)
+            self.say(f"iter {k} | scan | C1 of the opened state" + (", and a view down into what the lifted part opened" if look_in else ""))
             try:
-                scans.append(exe.rescan_object(self.c0, lambda p: disturbed(o.fit, action.point, p),
-                                               look_in=lifted(o.fit, action.point)))
+                scans.append(exe.rescan_object(self.c0, lambda p: disturbed(o.fit, action.point, p), look_in=look_in))
             except InputError as e:  # no way to a viewpoint: this action gives no part, the run goes on
                 o.entry["scan"] = f"no scan of the opened state: {e}"
                 self.say(f"iter {k} | {o.entry['scan']}")

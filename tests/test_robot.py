@@ -248,3 +248,23 @@ def test_a_lid_the_one_edge_from_the_folded_arm_clips_is_reached_down_its_approa
     assert came_in == [True]  # the one edge collided, and the steps down the axis got there
     pre = point + exe.config.approach_offset * approach / np.linalg.norm(approach)
     assert np.linalg.norm(exe.cup()[0] - pre) < 0.02
+
+
+def test_an_open_lid_is_also_scanned_from_above_into_its_bin(object_dirs):
+    # Trash can seed 0, its lid opened 90 % in the simulation as the robot stands where it scanned C0: the
+    # rescan takes the look-in view once the head has tilted down to it (taken after the level views' 0.6 s,
+    # it looked 24 degrees down and saw none of the bin's floor), and places it onto C0 and the other views.
+    world = build_world(Scenario(object_dir=str(object_dirs("trashcan", 0)), robot=RobotConfig(enabled=True)))
+    exe = Executive(world, PlanningScene(world), Scanner(world), np.random.default_rng(0))
+    c0 = exe.scan_object()
+    lid = world.gt.part("lid_0").joint
+    world.set_open_fractions(exe.context, {"lid_0": 0.9})
+    fit = FittedMotion("revolute", np.asarray(lid.origin_world), np.asarray(lid.direction_world), 0.9 * (lid.upper - lid.lower), 0.0, 0.3)
+    contact = np.array([c0.points[:, 0].max(), 0.0, c0.points[:, 2].max()])
+    c1 = exe.rescan_object(c0, lambda p: disturbed(fit, contact, p), look_in=True)
+    assert len(c1.camera_poses) == 4
+    assert -c1.camera_poses[3][2, 2] > np.sin(np.deg2rad(50.0))  # its optical axis, 60 degrees down
+    assert c1.view_errors_mm.max() < 5.0
+    body = c1.part_names.index(world.gt.parts[world.gt.body_index].name)
+    p = c1.points[c1.part_ids == body]
+    assert np.count_nonzero((p[:, 2] < 0.03) & (np.abs(p[:, :2]).max(1) < 0.1)) > 10  # the bin's floor: 18 of C1's 8,192 points
