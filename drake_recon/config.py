@@ -64,6 +64,8 @@ class ScanConfig:
     # A lifted part's opening faces up, which the front and side views see at a grazing angle (a trash can's bin: a
     # tenth of what its open lid reveals): its opened state takes one more view from above the object's front edge,
     # as high as the Fetch head reaches (1.06 m plus the torso's 0.386) and as near as its base stands off the front.
+    # Off: the paper's scan, the opened state's like C0's.
+    look_in: bool = True
     look_in_height: float = 1.4  # m
     look_in_standoff: float = 0.25  # m in front of the object's front face
     look_in_depth: float = 0.15  # m below the object's top, where the view aims

@@ -262,7 +262,7 @@ class Loop:
         scans: list[Scan] = []
 
         def scan_opened(o: Outcome) -> Scan | None:
-            look_in = lifted(o.fit, action.point)
+            look_in = exe.scanner.config.look_in and lifted(o.fit, action.point)
             self.say(f"iter {k} | scan | C1 of the opened state" + (", and a view down into what the lifted part opened" if look_in else ""))
             try:
                 scans.append(exe.rescan_object(self.c0, lambda p: disturbed(o.fit, action.point, p), look_in=look_in))
