@@ -263,13 +263,16 @@ class Loop:
 
         def scan_opened(o: Outcome) -> Scan | None:
             look_in = exe.scanner.config.look_in and lifted(o.fit, action.point)
-            self.say(f"iter {k} | scan | C1 of the opened state" + (", and a view down into what the lifted part opened" if look_in else ""))
+            self.say(f"iter {k} | scan | C1 of the opened state" + (", and a view down into the opening the part lifted from"
+                                                                    if look_in else ""))
             try:
                 scans.append(exe.rescan_object(self.c0, lambda p: disturbed(o.fit, action.point, p), look_in=look_in))
             except InputError as e:  # no way to a viewpoint: this action gives no part, the run goes on
                 o.entry["scan"] = f"no scan of the opened state: {e}"
                 self.say(f"iter {k} | {o.entry['scan']}")
                 return None
+            if look_in and len(scans[-1].camera_poses) <= len(self.c0.camera_poses):
+                self.say(f"iter {k} | scan | no collision-free way to the view down into the opening: C1 from C0's viewpoints only")
             return scans[-1]
 
         t0 = time.perf_counter()

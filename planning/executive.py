@@ -589,7 +589,7 @@ class Executive:
     def looked_in(self, view: View, placed: list[View], c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None) -> View:
         """A look-in view brought into C0's frame: onto what C0 saw and the ``placed`` views of the same opened state,
         which saw its open part and the upper inside too. Of C0 alone it sees little but the moved lid and the
-        hidden inside: on its own it went 10 mm off, against the others' 2."""
+        hidden inside: registered to C0 alone, as a side view is, a trash can's ended 10.3 mm off, this way 2.4 mm."""
         thin = np.asarray(open3d_cloud(view.points).voxel_down_sample(REGISTER_VOXEL).points)
         normals = normals_toward(thin, view.X_WC[:3, 3], NORMAL_KNN)
         others = [np.asarray(open3d_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points) for v in placed]
