@@ -271,7 +271,8 @@ class Loop:
                 o.entry["scan"] = f"no scan of the opened state: {e}"
                 self.say(f"iter {k} | {o.entry['scan']}")
                 return None
-            if look_in and len(scans[-1].camera_poses) <= len(self.c0.camera_poses):
+            # The look-in view, taken last, is the one that looks steeply down (the level views about 20 degrees).
+            if look_in and -scans[-1].camera_poses[-1][2, 2] < np.sin(np.deg2rad(45.0)):
                 self.say(f"iter {k} | scan | no collision-free way to the view down into the opening: C1 from C0's viewpoints only")
             return scans[-1]
 
