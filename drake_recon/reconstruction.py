@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from scipy.spatial import cKDTree
 
 from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
@@ -42,6 +43,10 @@ MIN_MOVING_POINTS = 60
 # across the motion share REPEAT_OUTLINE_SHARE: distinct drawers of bench_full56-58 shared none, bench_full57's drawer
 # pulled twice 0.54.
 REPEAT_ANGLE_DEG, REPEAT_AXIS_DISTANCE, REPEAT_OUTLINE_SHARE = 10.0, 0.05, 0.25
+# m; the cup held on the part it pulled, so a part cloud this far from the contact is a segmentation that missed it: in
+# 68 of bench_full56-59's 69 reconstructed iterations the contact lay within 0.02 of it (median 0.005), and the one
+# beyond, 0.078 (bench_full57's table 0, start mIoU 0.71), had missed the half of the drawer the cup held.
+CONTACT_OFF_PART = 0.04
 
 
 @dc.dataclass
@@ -338,6 +343,11 @@ class Loop:
         if part >= 0:  # evaluation: the amount C1 truly stood open, rad or m as the joint
             record["range_error"] = abs(fit.range - (c1.joint_positions[opened] - self.gt.parts[part].joint.lower))
         merged = part_cloud(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
+        record["contact_off_part_m"] = float(cKDTree(merged.points).query(o.entry["contact"])[0])
+        if record["contact_off_part_m"] > CONTACT_OFF_PART:
+            record["warning"] = (f"the cup held {record['contact_off_part_m'] * 1000:.0f} mm from the part's points: "
+                                 "its segmentation is suspect")
+            self.say(f"iter {k} | segmentation | {record['warning']}")
         motion, again = fit, repeated_part(state.parts, fit, merged)
         if again is None:
             name = f"part_{len(state.parts)}"

@@ -42,6 +42,8 @@ def write_report_page(out: Path, report: dict) -> Path:
     for r in report["iterations"]:
         it = out / f"iter_{r['iteration']}"
         again = f", {r['repeats']} again: merged with its earlier pull" if r.get("repeats") else ""
+        if r.get("warning"):
+            again += f"; {r['warning']}"
         what = html.escape(f"iteration {r['iteration']}: {r.get('result', '')}{again} (opened in truth: {r.get('opened_part')})")
         gallery.append(f"<tr><th colspan=4 style='text-align:left'>{what}</th></tr><tr>{''.join(_img(it / s) for s in STAGES)}</tr>")
     stop_map = (f"<h2>The map the loop stopped on</h2><table><tr>{_img(out / 'final_map.png')}</tr></table>\n"

@@ -14,7 +14,7 @@ from drake_recon.interact_job import LoopConfig
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.objects.source import ObjectSource
 from drake_recon.reconstruct_job import reconstruct
-from drake_recon.reconstruction import LoopState, ModelFiles, PartModel, ReconstructConfig, repeated_part
+from drake_recon.reconstruction import CONTACT_OFF_PART, LoopState, ModelFiles, PartModel, ReconstructConfig, repeated_part
 from drake_recon.twin import check_twin, write_twin
 from perception.action_selection import SelectionConfig
 from perception.cloud_update import Cloud
@@ -141,6 +141,7 @@ def test_reconstruct_writes_parts_twin_and_report_and_resumes_a_killed_run(tmp_p
     assert 0 < first["registration_mm"] < 10
     record = json.loads((out / "iter_0" / "iteration.json").read_text())
     assert record["result"] == "reconstructed" and (out / "iter_0" / f"{record['part']}.obj").is_file()
+    assert record["contact_off_part_m"] < CONTACT_OFF_PART and "warning" not in record  # the cup held on the part found
     # How far the part stood open in C1, from the scans, against the simulator's joint.
     assert record["range_error"] < (np.deg2rad(2.0) if record["fitted"]["type"] == "revolute" else 0.01)
     assert (out / "twin" / "twin.sdf").is_file() and (out / "twin" / "twin.urdf").is_file()
