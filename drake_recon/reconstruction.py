@@ -127,6 +127,12 @@ def repeated_part(parts: list[PartModel], fit: FittedMotion, cloud: Cloud) -> in
     return None
 
 
+def off_part(contact: np.ndarray, part: Cloud) -> tuple[float, str | None]:
+    """How far (m) a part's merged cloud lies from where the cup held it, and a warning where that passes CONTACT_OFF_PART."""
+    d = float(cKDTree(part.points).query(contact)[0])
+    return d, (f"the cup held {d * 1000:.0f} mm from the part's points: its segmentation is suspect" if d > CONTACT_OFF_PART else None)
+
+
 class Perception:
     """The three networks behind one perception diagram (loop steps 2, 7, 8)."""
 
@@ -343,11 +349,10 @@ class Loop:
         if part >= 0:  # evaluation: the amount C1 truly stood open, rad or m as the joint
             record["range_error"] = abs(fit.range - (c1.joint_positions[opened] - self.gt.parts[part].joint.lower))
         merged = part_cloud(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
-        record["contact_off_part_m"] = float(cKDTree(merged.points).query(o.entry["contact"])[0])
-        if record["contact_off_part_m"] > CONTACT_OFF_PART:
-            record["warning"] = (f"the cup held {record['contact_off_part_m'] * 1000:.0f} mm from the part's points: "
-                                 "its segmentation is suspect")
-            self.say(f"iter {k} | segmentation | {record['warning']}")
+        record["contact_off_part_m"], warning = off_part(np.asarray(o.entry["contact"]), merged)
+        if warning:
+            record["warning"] = warning
+            self.say(f"iter {k} | segmentation | {warning}")
         motion, again = fit, repeated_part(state.parts, fit, merged)
         if again is None:
             name = f"part_{len(state.parts)}"

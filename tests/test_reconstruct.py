@@ -14,7 +14,7 @@ from drake_recon.interact_job import LoopConfig
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.objects.source import ObjectSource
 from drake_recon.reconstruct_job import reconstruct
-from drake_recon.reconstruction import CONTACT_OFF_PART, LoopState, ModelFiles, PartModel, ReconstructConfig, repeated_part
+from drake_recon.reconstruction import CONTACT_OFF_PART, LoopState, ModelFiles, PartModel, ReconstructConfig, off_part, repeated_part
 from drake_recon.twin import check_twin, write_twin
 from perception.action_selection import SelectionConfig
 from perception.cloud_update import Cloud
@@ -71,6 +71,14 @@ def _true_model(truth: Truth, k: int, joint=None, shift=0.0) -> PartModel:
         fit = FittedMotion(joint.type, np.asarray(joint.origin_world) + shift, np.asarray(joint.direction_world), joint.upper, 0.0, np.inf)
     pts = truth.surfaces[k]
     return PartModel(truth.gt.parts[k].name, fit, Cloud(pts, np.zeros_like(pts)), pts, "truth", mesh, k)
+
+
+def test_a_part_found_away_from_where_the_cup_held_is_flagged():
+    u, v = np.meshgrid(np.linspace(0.0, 0.4, 41), np.linspace(0.0, 0.3, 31))
+    front = Cloud(np.column_stack([np.full(u.size, 0.5), u.ravel(), v.ravel()]), np.tile([1.0, 0.0, 0.0], (u.size, 1)))
+    assert off_part(np.array([0.503, 0.2, 0.15]), front) == (pytest.approx(0.003), None)  # held on the part found
+    d, warning = off_part(np.array([0.5, 0.2, 0.36]), front)  # 6 cm above it: the segmentation missed the half the cup held
+    assert d == pytest.approx(0.06) and d > CONTACT_OFF_PART and "60 mm" in warning
 
 
 def test_a_twin_of_the_true_parts_re_simulates_onto_the_object_and_a_wrong_axis_does_not(object_dirs, scanner_of, tmp_path):
