@@ -562,9 +562,7 @@ class Executive:
         two fridges and a table, the two steps left the views 3.6 mm off on average (largest 16), against 32
         (77) all together only and 38 (137) one by one only. With both, the recorded views of 11 pulls (3 of
         them oracle draws) ended 16.1 mm off on average, the eight network pulls' 5.1 (18.3 and 8.2 unheld)."""
-        # Each view thinned to REGISTER_VOXEL first: its 40,000 to 140,000 points took half a minute a scan.
-        thin = [np.asarray(open3d_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points) for v in views]
-        thin_normals = [normals_toward(p, v.X_WC[:3, 3], NORMAL_KNN) for p, v in zip(thin, views)]
+        thin, thin_normals = zip(*map(_thinned, views))
         together = self._comparable(np.concatenate(thin), np.concatenate(thin_normals), c0, moved)
         # With the odometry prior of the first view's base (the camera stands a hand's width from it): with the door
         # and the interior left out, a fridge leaves little but side walls, and along them the views slid 10 cm.
@@ -590,12 +588,10 @@ class Executive:
         """A look-in view brought into C0's frame: onto what C0 saw and the ``placed`` views of the same opened state,
         which saw its open part and the upper inside too. Of C0 alone it sees little but the moved lid and the
         hidden inside: registered to C0 alone, as a side view is, a trash can's ended 10.3 mm off, this way 2.4 mm."""
-        thin = np.asarray(open3d_cloud(view.points).voxel_down_sample(REGISTER_VOXEL).points)
-        normals = normals_toward(thin, view.X_WC[:3, 3], NORMAL_KNN)
-        others = [np.asarray(open3d_cloud(v.points).voxel_down_sample(REGISTER_VOXEL).points) for v in placed]
+        thin, normals = _thinned(view)
+        others, others_normals = zip(*map(_thinned, placed))
         target = np.concatenate([_unmoved(c0.points, moved), *others])
-        target_normals = np.concatenate([_unmoved(c0.normals, moved, c0.points),
-                                         *(normals_toward(p, v.X_WC[:3, 3], NORMAL_KNN) for p, v in zip(others, placed))])
+        target_normals = np.concatenate([_unmoved(c0.normals, moved, c0.points), *others_normals])
         T = _rounds(lambda T: register(_apply(T, thin), target, source_normals=normals @ T[:3, :3].T, target_normals=target_normals,
                                        prior_sigma=self.drift_sigma, pivot=self.q()[self.base]))
         return _moved_view(view, T)
@@ -930,6 +926,13 @@ def _prior_information(sigma: np.ndarray, d: np.ndarray) -> np.ndarray:
     A = np.array([[1.0, 0.0, -d[1]], [0.0, 1.0, d[0]], [0.0, 0.0, 1.0]])  # register's x = A (base's x, y, yaw)
     A_inv = np.linalg.inv(A)
     return A_inv.T @ np.diag(1.0 / np.asarray(sigma, float) ** 2) @ A_inv
+
+
+def _thinned(view: View) -> tuple[np.ndarray, np.ndarray]:
+    """A view thinned to REGISTER_VOXEL, with normals toward its camera, for the registrations of an opened state
+    (a view's 40,000 to 140,000 points took half a minute a scan)."""
+    points = np.asarray(open3d_cloud(view.points).voxel_down_sample(REGISTER_VOXEL).points)
+    return points, normals_toward(points, view.X_WC[:3, 3], NORMAL_KNN)
 
 
 def _rounds(step_of: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
