@@ -2,8 +2,8 @@
 
 The loop's meshes feed nothing the robot decides, so the clouds each network run saved
 (`iter_K/part_N.npz`, `body/body.npz`: merged and completed) are all a meshing change needs:
-minutes instead of a bench's hour. The body's walls become plates as the loop makes them
-(`as_plates`, from its scanned cloud). Prints E_recon CD (x1e3), EMD (x1e2) and interior coverage
+minutes instead of a bench's hour. The body's and the parts' walls become plates as the loop makes
+them (`as_plates`, from each one's scanned cloud). Prints E_recon CD (x1e3), EMD (x1e2) and interior coverage
 per run and their means for every mesher asked, beside the run's own report and the paper's figures.
 Run:
     .venv/bin/python benchmarks/bench_remesh.py runs/bench_full30 [--mesher undc ball_pivoting]
@@ -29,34 +29,31 @@ SURFACE = ("E_recon_cd", "E_recon_emd")  # a mean over the body and the parts
 FIGURES = (*SURFACE, "interior_coverage")
 
 
-def clouds(run: Path, gt: GroundTruth, report: dict, body: dict) -> list[tuple[str, np.ndarray, int, bool]]:
-    """(name, completed cloud in the world frame, true part, a panel: revolute) of the body (its saved ``body.npz``)
-    and every reconstructed part."""
+def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, dict, int, bool]]:
+    """(name, saved clouds: scanned ``partial_*`` and ``completed``, world frame, true part, a panel: revolute) of the
+    body (its ``body.npz``) and every reconstructed part."""
     names = [p.name for p in gt.parts]
-    out = [("body", body["completed"], gt.body_index, False)]
+    out = [("body", np.load(run / "body" / "body.npz"), gt.body_index, False)]
     for part in report["parts"]:
-        out.append((part["name"], np.load(saved_part(run, part["name"], ".npz"))["completed"], names.index(part["true_part"]),
+        out.append((part["name"], np.load(saved_part(run, part["name"], ".npz")), names.index(part["true_part"]),
                     part["fitted"]["type"] == "revolute"))
     return out
 
 
 def score(run: Path, report: dict, meshers: list[str]) -> dict:
     truth = run_truth(run)
-    static = np.load(run / "body" / "body.npz")  # the static cloud the body was completed from, and its completion
-    items = clouds(run, truth.gt, report, static)
+    items = clouds(run, truth.gt, report)
     T_NS = scan_frame(Scan.load(run / "c0" / "scan.npz").points)  # the loop's normalisation, from its own C0
     out = {}
     for mesher in meshers:
         meshes, errors = [], []
-        for k, (name, completed, part, panel) in enumerate(items):
+        for k, (name, saved, part, panel) in enumerate(items):
             truth.rng = np.random.default_rng(k)  # the same truth draws for every mesher
             try:
-                mesh = mesh_cloud(completed, mesher, panel=panel)
+                mesh = mesh_cloud(saved["completed"], mesher, panel=panel)
             except InputError:  # that mesher made nothing of this cloud: it scores as missing
                 continue
-            if name == "body":
-                mesh = as_plates(mesh, static["partial_points"], static["partial_normals"], completed, T_NS)[0]
-            meshes.append(mesh)
+            meshes.append(as_plates(mesh, saved["partial_points"], saved["partial_normals"], saved["completed"], T_NS)[0])
             errors.append(truth.surface_errors(part, None, meshes[-1]))
         out[mesher] = {f: float(np.mean([e[f] for e in errors])) if errors else float("nan") for f in SURFACE}
         out[mesher] |= {"interior_coverage": truth.interior_coverage(meshes), "parts_meshed": f"{len(meshes)}/{len(items)}"}

@@ -377,6 +377,9 @@ class Loop:
         t0 = time.perf_counter()
         self.say(f"iter {k} | meshing | {name} ({self.config.mesher})")
         mesh = mesh_cloud(completed, self.config.mesher, panel=motion.type == "revolute")
+        if not self.perception.oracle:  # as the body's walls: P0 saw a panel's outer face, P1 moved back its inner one
+            mesh, plates = as_plates(mesh, merged.points, merged.normals, completed, self.T_NS)
+            how = f"{how}; {plates}"
         self.clock("meshing", t0)
         model = PartModel(name, motion, merged, completed, how, mesh, part if part >= 0 else None)
         model.save(iter_dir)

@@ -116,7 +116,7 @@ def wall_thickness(points: np.ndarray, normals: np.ndarray) -> float | None:
 
 
 def as_plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, completed: np.ndarray, T_N: np.ndarray) -> tuple[trimesh.Trimesh, str]:
-    """A static body's ``mesh`` with its walls given their scanned faces and thickness: a mesh face with scanned
+    """A static body's or a part's ``mesh`` with its walls given their scanned faces and thickness: a mesh face with scanned
     points of its plane nearby (``points``, ``normals`` facing out; the mesh's frame) moves onto them, and a copy of it
     goes the measured wall thickness behind them, or onto the opposite face where the scans saw both. A copy is left
     out where the mesh already has it (a face within a third of the thickness, which then moves onto the copy's plane)
@@ -138,9 +138,11 @@ def _plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, comp
     n, c = mesh.face_normals, mesh.triangles_center
     h_front, h_back = _heights(c, n, points, normals, PLATE_REACH, lambda cos: cos > PLATE_ALIGN, lambda cos: cos < -PLATE_ALIGN)
     h_front, h_back = (np.where(np.abs(h) < PLATE_SNAP * t, h, np.nan) for h in (h_front, h_back))
-    # The face's plane: its front's (normal along n) if seen, else its back's; the copy lies behind it.
-    onto = np.where(np.isfinite(h_front), h_front, h_back)
-    behind = np.where(np.isfinite(h_front), np.where(np.isfinite(h_back), h_back, h_front - t), h_back + t)
+    # The face's plane: its front's (normal along n) if seen, unless it already stands on its back's, as a sheet whose
+    # normals point into the wall does; the copy lies on the other plane, or the thickness beyond the one.
+    front = np.isfinite(h_front) & ~((np.abs(h_back) < PLATE_STAND_IN * t) & (np.abs(h_back) < np.abs(h_front)))
+    onto = np.where(front, h_front, h_back)
+    behind = np.where(front, np.where(np.isfinite(h_back), h_back, h_front - t), np.where(np.isfinite(h_front), h_front, h_back + t))
     seen = np.isfinite(onto)
     target = c + np.nan_to_num(behind)[:, None] * n
     absent = cKDTree(surface_samples(mesh, int(np.clip(mesh.area / (t / 6) ** 2, 1000, 500_000)))).query(target)[0] > PLATE_STAND_IN * t

@@ -134,3 +134,21 @@ def test_a_sheet_standing_in_for_a_walls_other_face_moves_onto_it():
     inner = plated.vertices[len(_sheet(t / 2).vertices):]
     assert np.abs(inner[:, 0] + t / 2).max() < 0.003, how  # on the inner face, seen there or not
     assert "25% moved onto the second face they stand in for" in how  # the half no scan saw from behind
+
+
+def test_a_sheet_on_a_walls_inner_face_stays_there_where_the_wall_is_thinner():
+    # A door's inner face seen everywhere, its outer face 3 cm in front of it, and 2 cm where a recess thins it (z > 0);
+    # the mesher's sheet lies on the inner face with its normals pointing into the door.
+    rng = np.random.default_rng(2)
+    back = np.column_stack([np.full(3000, -0.015), rng.uniform(-0.3, 0.3, (3000, 2))])
+    thick = np.column_stack([np.full(3000, 0.015), rng.uniform(-0.3, 0.3, 3000), rng.uniform(-0.3, 0.0, 3000)])
+    thin = np.column_stack([np.full(1000, 0.005), rng.uniform(-0.3, 0.3, 1000), rng.uniform(0.0, 0.3, 1000)])
+    points = np.concatenate([back, thick, thin]) + rng.normal(0, 0.001, (7000, 3))
+    normals = np.repeat([[-1.0, 0, 0], [1.0, 0, 0], [1.0, 0, 0]], [3000, 3000, 1000], axis=0)
+    band = np.column_stack([rng.uniform(-0.015, 0.015, 5000), rng.uniform(-0.3, 0.3, (5000, 2))])
+    plated, how = as_plates(_sheet(-0.012), points, normals, band, np.eye(4))
+    inner = np.column_stack([np.full(2000, -0.015), rng.uniform(-0.25, 0.25, 2000), rng.uniform(0.03, 0.25, 2000)])
+    samples = cKDTree(surface_samples(plated, 100_000))
+    # Moved onto the thin part's outer face, the sheet had left the inner face 0.02 away (95th percentile).
+    assert np.quantile(samples.query(inner)[0], 0.95) < 0.004, how
+    assert np.quantile(samples.query(inner + [0.02, 0, 0])[0], 0.95) < 0.005, how  # the copy on the outer face
