@@ -78,9 +78,10 @@ def surface_samples(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> np.ndarray:
     return np.asarray(points)
 
 
-# The static body's walls as plates (``as_plates``; normalised units). The completion blurs a wall's two faces into
-# one band and UNDC meshes one sheet inside it (bench_full48's bodies: the true exterior lay a median 0.004-0.015
-# from the mesh), while the scans saw one face of most walls, and both faces of some, to a median 0.003 (stop 38).
+# The static body's and the parts' walls as plates (``as_plates``; normalised units). The completion blurs a wall's
+# two faces into one band and UNDC meshes one sheet inside it (bench_full48's bodies: the true exterior lay a median
+# 0.004-0.015 from the mesh), while the scans saw one face of most walls, and both faces of some, to a median 0.003
+# (stop 38).
 WALL_REACH = 0.06  # farthest apart the two faces of one wall are looked for in the scanned cloud
 WALL_LATERAL = 0.005  # the opposite face's point lies this close to the line along the first point's normal
 WALL_MIN = 0.002  # thinner than any wall: opposite normals nearer than this are one face's noise
