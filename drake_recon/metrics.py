@@ -39,19 +39,25 @@ def emd(a: np.ndarray, b: np.ndarray) -> float:
     return float(D[rows, cols].mean())
 
 
-def axis_errors(fit_origin, fit_dir, true_origin, true_dir, revolute: bool, scale_norm: float) -> dict:
-    """E_mo^dir = 1 - |cos| (x1e2) with the angle in degrees; E_mo^pos = line-line distance (x1e2, normalised)."""
+def axis_errors(fit_origin, fit_dir, true_origin, true_dir, revolute: bool, scale_norm: float, at=None) -> dict:
+    """E_mo^dir = 1 - |cos| (x1e2) with the angle in degrees; E_mo^pos = line-line distance (x1e2, normalised). Two
+    skew lines' distance is their closest approach, which can lie far from the part: given the part's centre ``at``,
+    also how far the fitted axis passes from the true one there (``E_mo_pos_at_part``, the same units)."""
     a, b = np.asarray(fit_dir, float), np.asarray(true_dir, float)
     cos = abs(float(np.dot(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
     out = {"E_mo_dir": (1 - min(cos, 1.0)) * 100, "angle_deg": float(np.degrees(np.arccos(min(cos, 1.0))))}
     if revolute:
-        w = np.asarray(fit_origin, float) - np.asarray(true_origin, float)
+        fo, to = np.asarray(fit_origin, float), np.asarray(true_origin, float)
+        w = fo - to
         cr = np.cross(a, b)
         if np.linalg.norm(cr) < 1e-9:
             dist = np.linalg.norm(np.cross(w, b)) / np.linalg.norm(b)
         else:
             dist = abs(np.dot(w, cr)) / np.linalg.norm(cr)
         out["E_mo_pos"] = float(dist * scale_norm * 100)
+        if at is not None:
+            v = to + np.dot(np.asarray(at, float) - to, b) / np.dot(b, b) * b - fo  # from the fitted origin to the true axis there
+            out["E_mo_pos_at_part"] = float(np.linalg.norm(v - np.dot(v, a) / np.dot(a, a) * a) * scale_norm * 100)
     return out
 
 

@@ -231,7 +231,7 @@ def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartMod
         if p.true_part is not None:
             j = gt.parts[p.true_part].joint
             row["errors"] = axis_errors(p.motion.origin, p.motion.direction, j.origin_world, j.direction_world, j.type == "revolute",
-                                        gt.scale_norm)
+                                        gt.scale_norm, at=p.partial.points.mean(0))
             row["type_correct"] = p.motion.type == j.type
             row |= truth.surface_errors(p.true_part, p.completed, p.mesh)
         parts.append(row)
@@ -261,6 +261,7 @@ def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartMod
            for k in ("E_comp_cd", "E_comp_emd", "E_recon_cd", "E_recon_emd", "cd_floor", "emd_floor")},
         "E_mo_dir": _mean([r["errors"]["E_mo_dir"] for r in parts if "errors" in r]),
         "E_mo_pos": _mean([r["errors"]["E_mo_pos"] for r in parts if "errors" in r and "E_mo_pos" in r["errors"]]),
+        "E_mo_pos_at_part": _mean([r["errors"]["E_mo_pos_at_part"] for r in parts if "errors" in r and "E_mo_pos_at_part" in r["errors"]]),
         # Motion range error (DESIGN.md section 5) of the amount the part stood open in C1: degrees, x1e2 normalised.
         "E_range_deg": _mean([np.degrees(r["range_error"]) for r in state.iterations if _opened_by(r, "revolute")]),
         "E_range": _mean([r["range_error"] * gt.scale_norm * 1e2 for r in state.iterations if _opened_by(r, "prismatic")]),

@@ -55,6 +55,15 @@ def test_axis_errors_of_known_lines():
     assert "E_mo_pos" not in axis_errors([0, 0, 0], [1, 0, 0], [0, 0, 0], [1, 0, 0], False, 1.0)
 
 
+def test_a_tilted_axis_that_crosses_the_true_one_is_off_at_the_part():
+    # Crossing at the origin, 0.01 rad apart: the paper's line-line distance is 0, yet 1 unit along the axis, where the
+    # part stands, the fitted axis passes 0.01 from the true one.
+    e = axis_errors([0, 0, 0], [0, np.sin(0.01), np.cos(0.01)], [0, 0, 0], [0, 0, 1], True, 2.0, at=[0.3, 0, 1.0])
+    assert e["E_mo_pos"] == pytest.approx(0, abs=1e-9)
+    assert e["E_mo_pos_at_part"] == pytest.approx(0.01 * 2.0 * 100, rel=1e-3)
+    assert "E_mo_pos_at_part" not in axis_errors([0, 0, 0], [0, 0, 1], [0, 0, 0], [0, 0, 1], True, 2.0)
+
+
 def test_the_swept_region_holds_the_open_and_closed_door_and_not_the_far_side():
     from planning.motion_fit import FittedMotion, disturbed
 

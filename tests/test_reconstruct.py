@@ -21,7 +21,7 @@ from perception.cloud_update import Cloud
 from planning.motion_fit import FittedMotion
 
 REPORT_KEYS = {"A_action", "mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end", "E_comp_cd", "E_comp_emd", "E_recon_cd",
-               "E_recon_emd", "E_mo_dir", "E_mo_pos", "interior_coverage", "twin_cd", "n_parts_true", "n_parts_found", "timing",
+               "E_recon_emd", "E_mo_dir", "E_mo_pos", "E_mo_pos_at_part", "interior_coverage", "twin_cd", "n_parts_true", "n_parts_found", "timing",
                "object_source", "object_scale", "object_pose_world"}
 
 
@@ -147,6 +147,8 @@ def test_reconstruct_writes_parts_twin_and_report_and_resumes_a_killed_run(tmp_p
     assert first["mIoU_start"] > 0.9 and first["twin"]["cd_at_100"] < 10
     # The opened state's views were registered to C0 to within a centimetre (measured against the truth).
     assert 0 < first["registration_mm"] < 10
+    # The paper's E_mo_pos is the axes' closest approach, so at the door they stand no nearer.
+    assert first["E_mo_pos_at_part"] >= first["E_mo_pos"] > 0
     record = json.loads((out / "iter_0" / "iteration.json").read_text())
     assert record["result"] == "reconstructed" and (out / "iter_0" / f"{record['part']}.obj").is_file()
     assert record["contact_off_part_m"] < CONTACT_OFF_PART and "warning" not in record  # the cup held on the part found
