@@ -55,9 +55,9 @@ def axis_errors(fit_origin, fit_dir, true_origin, true_dir, revolute: bool, scal
         else:
             dist = abs(np.dot(w, cr)) / np.linalg.norm(cr)
         out["E_mo_pos"] = float(dist * scale_norm * 100)
-        if at is not None:
-            v = to + np.dot(np.asarray(at, float) - to, b) / np.dot(b, b) * b - fo  # from the fitted origin to the true axis there
-            out["E_mo_pos_at_part"] = float(np.linalg.norm(v - np.dot(v, a) / np.dot(a, a) * a) * scale_norm * 100)
+        if at is not None:  # the true axis's point nearest the part, and its distance from the fitted line
+            p = to + np.dot(np.asarray(at, float) - to, b) / np.dot(b, b) * b
+            out["E_mo_pos_at_part"] = float(np.linalg.norm(np.cross(p - fo, a)) / np.linalg.norm(a) * scale_norm * 100)
     return out
 
 
