@@ -282,9 +282,9 @@ class Loop:
                 o.entry["scan"] = f"no scan of the opened state: {e}"
                 self.say(f"iter {k} | {o.entry['scan']}")
                 return None
-            # The look-in view, taken last, is the one that looks steeply down (the level views about 20 degrees).
-            if look_in and -scans[-1].camera_poses[-1][2, 2] < np.sin(np.deg2rad(45.0)):
-                self.say(f"iter {k} | scan | no collision-free way to the view down into the opening: C1 from C0's viewpoints only")
+            if scans[-1].missed_views:
+                o.entry["scan_missed"] = scans[-1].missed_views
+                self.say(f"iter {k} | scan | no collision-free way to {' or '.join(scans[-1].missed_views)}: C1 from the views the robot could take")
             return scans[-1]
 
         t0 = time.perf_counter()

@@ -57,6 +57,8 @@ class Scan:
     # A rest scan whose front view was taken nearer (``near_front_view``): the same scan with the first look in
     # that view's place, fused with the same side views.
     first_look: Scan | None = None
+    # The robot's own account: the planned viewpoints it found no collision-free way to, whose views the scan lacks.
+    missed_views: list[str] = dc.field(default_factory=list)
 
     @property
     def points_norm(self) -> np.ndarray:
@@ -322,7 +324,7 @@ class Scanner:
             ids.append(view.part_ids[keep])
         pts, nrm, clean, ids = map(np.concatenate, (pts, nrm, clean, ids))
         if len(pts) < MIN_POINTS:
-            raise InputError(f"empty scan: only {len(pts)} valid points in three views")
+            raise InputError(f"empty scan: only {len(pts)} valid points in {len(views)} views")
         idx = farthest_point_indices(pts, n_points, rng)
         interior = self.interior_flags(context, clean[idx], ids[idx], nrm[idx])
         return Scan(points=pts[idx].astype(np.float32), normals=nrm[idx].astype(np.float32), part_ids=ids[idx].astype(np.int16),

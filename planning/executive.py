@@ -522,7 +522,8 @@ class Executive:
         """The paper's three-view scan with the head camera: from where the robot stands, then
         from the two front sides of the box it estimates; later views are registered to the first. In a
         scan of an opened state (``c0`` given, ``moved`` marking where the part moved) the views are
-        then brought into C0's frame (``registered_to``); ``look_in`` adds the view down into C0's box."""
+        then brought into C0's frame (``registered_to``); ``look_in`` adds the view down into C0's box. A viewpoint
+        with no collision-free way to it is left out and named in the scan's ``missed_views``."""
         if look:
             self.look_at(self.world.X_WO[:3, 3] + np.array([0.0, 0.0, 0.6]))
             self.settle(0.6)
@@ -536,18 +537,25 @@ class Executive:
         if X_near is not None and self.drive_to_view(X_near[:3, 3], center):
             near = self.capture()  # seen through the odometry's drift (C0's views 23 mm off on a microwave): localised on the look
             front = _moved_view(near, self.correct_belief(near.points, first_look.points))
-        side = []
-        for X in self.scanner.side_views(first_look.points, first_look.X_WC):  # as without the nearer view (``fused_rest_scan``)
+        side, missed = [], []
+        for k, X in enumerate(self.scanner.side_views(first_look.points, first_look.X_WC)):  # as without the nearer view (``fused_rest_scan``)
             if self.drive_to_view(X[:3, 3], center):  # fuse the views the robot could take
                 side.append(self.capture())
+            else:
+                missed.append(f"side view {k + 1}")
         side = [_moved_view(v, register(v.points, front.points)) for v in side]
         if c0 is None:
-            return self.scanner.fused_rest_scan(self.context, first_look, front, side, self.rng, n_points)
-        views = self.registered_to(c0, moved, [front, *side])
-        if look_in and self.drive_to_view(*self.scanner.look_in_view(c0.points, c0.camera_poses[0])):
-            self.settle_head()
-            views.append(self.looked_in(self.capture(), views, c0, moved))
-        return self.scanner.fuse(self.context, views, self.rng, n_points)
+            scan = self.scanner.fused_rest_scan(self.context, first_look, front, side, self.rng, n_points)
+        else:
+            views = self.registered_to(c0, moved, [front, *side])
+            if look_in and self.drive_to_view(*self.scanner.look_in_view(c0.points, c0.camera_poses[0])):
+                self.settle_head()
+                views.append(self.looked_in(self.capture(), views, c0, moved))
+            elif look_in:
+                missed.append("the view down into the opening")
+            scan = self.scanner.fuse(self.context, views, self.rng, n_points)
+        scan.missed_views = missed
+        return scan
 
     def registered_to(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None, views: list[View]) -> list[View]:
         """The views of an opened state (the first, then the side views registered to it), each brought into

@@ -250,6 +250,16 @@ def test_a_lid_the_one_edge_from_the_folded_arm_clips_is_reached_down_its_approa
     assert np.linalg.norm(exe.cup()[0] - pre) < 0.02
 
 
+def test_a_scan_says_which_viewpoints_the_robot_could_not_reach(object_dirs, monkeypatch):
+    # Every drive to a viewpoint refused: the scan is the first look alone, and it names the two side views it lacks.
+    world = build_world(Scenario(object_dir=str(object_dirs("trashcan", 0)), robot=RobotConfig(enabled=True)))
+    exe = Executive(world, PlanningScene(world), Scanner(world), np.random.default_rng(0))
+    monkeypatch.setattr(Executive, "drive_to_view", lambda self, eye, target: False)
+    c0 = exe.scan_object()
+    assert c0.missed_views == ["side view 1", "side view 2"]
+    assert len(c0.camera_poses) == 1
+
+
 def test_an_open_lid_is_also_scanned_from_above_into_its_bin(object_dirs):
     # Trash can seed 0, its lid opened 90 % in the simulation as the robot stands where it scanned C0: the
     # rescan takes the look-in view once the head has tilted down to it (taken after the level views' 0.6 s,
@@ -262,7 +272,7 @@ def test_an_open_lid_is_also_scanned_from_above_into_its_bin(object_dirs):
     fit = FittedMotion("revolute", np.asarray(lid.origin_world), np.asarray(lid.direction_world), 0.9 * (lid.upper - lid.lower), 0.0, 0.3)
     contact = np.array([c0.points[:, 0].max(), 0.0, c0.points[:, 2].max()])
     c1 = exe.rescan_object(c0, lambda p: disturbed(fit, contact, p), look_in=True)
-    assert len(c1.camera_poses) == 4
+    assert len(c1.camera_poses) == 4 and c1.missed_views == []
     assert -c1.camera_poses[3][2, 2] > np.sin(np.deg2rad(50.0))  # its optical axis, 60 degrees down
     assert c1.view_errors_mm.max() < 5.0
     body = c1.part_names.index(world.gt.parts[world.gt.body_index].name)
