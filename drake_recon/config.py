@@ -42,10 +42,6 @@ class NoiseConfig:
     k: float = 0.001  # 1/m
     dropout: float = 0.02  # share of valid pixels lost at random
 
-    def sigma(self, z):
-        """The depth noise's standard deviation (m) at depth ``z`` (m; a float or an array)."""
-        return self.sigma0 + self.k * z**2
-
 
 @dc.dataclass
 class CameraConfig:

@@ -59,9 +59,6 @@ class Scan:
     first_look: Scan | None = None
     # The robot's own account: the planned viewpoints it found no collision-free way to, whose views the scan lacks.
     missed_views: list[str] = dc.field(default_factory=list)
-    # (N,) m: each point's depth noise by the sensor's model at the depth its view saw it (``NoiseConfig.sigma``), what
-    # the robot knows of its sensor; None in a scan saved before stop 51.
-    sigma: np.ndarray | None = None
 
     @property
     def points_norm(self) -> np.ndarray:
@@ -79,8 +76,7 @@ class Scan:
         np.savez_compressed(out / "scan.npz", points=self.points, normals=self.normals, part_ids=self.part_ids,
                             interior=self.interior, camera_poses=self.camera_poses, T_NW=self.T_NW,
                             part_names=np.array(self.part_names), joint_names=np.array(list(self.joint_positions)),
-                            joint_positions=np.array(list(self.joint_positions.values()), float), view_errors_mm=self.view_errors_mm,
-                            **({} if self.sigma is None else {"sigma": self.sigma}))
+                            joint_positions=np.array(list(self.joint_positions.values()), float), view_errors_mm=self.view_errors_mm)
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points.astype(float)))
         pcd.normals = o3d.utility.Vector3dVector(self.normals.astype(float))
         pcd.colors = o3d.utility.Vector3dVector(part_colors(self.part_ids))
@@ -96,8 +92,7 @@ class Scan:
         look = path.parent / "first_look" / path.name
         return Scan(d["points"], d["normals"], d["part_ids"], d["interior"], d["camera_poses"], d["T_NW"],
                     [str(s) for s in d["part_names"]], dict(zip([str(s) for s in d["joint_names"]], d["joint_positions"].tolist())),
-                    d["view_errors_mm"] if "view_errors_mm" in d.files else np.zeros(0), Scan.load(look) if look.is_file() else None,
-                    sigma=d["sigma"] if "sigma" in d.files else None)
+                    d["view_errors_mm"] if "view_errors_mm" in d.files else np.zeros(0), Scan.load(look) if look.is_file() else None)
 
 
 def normals_toward(points: np.ndarray, eye: np.ndarray, knn: int) -> np.ndarray:
@@ -184,7 +179,7 @@ class Scanner:
             noise = self.config.noise
             keep = rng.random(len(z)) >= noise.dropout
             u, v, z, clean = u[keep], v[keep], z[keep], clean[keep]
-            z_noisy = z + rng.normal(0.0, 1.0, len(z)) * noise.sigma(z)
+            z_noisy = z + rng.normal(0.0, 1.0, len(z)) * (noise.sigma0 + noise.k * z**2)
             noisy = self._backproject(u, v, z_noisy, X_WC)
         else:
             noisy = clean
@@ -319,7 +314,7 @@ class Scanner:
         c = self.config
         n_points = n_points or c.n_points
         per_view = c.raw_cap // len(views)
-        pts, nrm, clean, ids, sigma = [], [], [], [], []
+        pts, nrm, clean, ids = [], [], [], []
         for view in views:
             keep = rng.permutation(len(view.points))[:per_view]
             p = view.points[keep]
@@ -327,8 +322,7 @@ class Scanner:
             nrm.append(normals_toward(p, view.X_WC[:3, 3], c.normal_knn))
             clean.append(view.clean[keep])
             ids.append(view.part_ids[keep])
-            sigma.append(c.noise.sigma((p - view.X_WC[:3, 3]) @ view.X_WC[:3, 2]))  # the depth: along the camera's z axis
-        pts, nrm, clean, ids, sigma = map(np.concatenate, (pts, nrm, clean, ids, sigma))
+        pts, nrm, clean, ids = map(np.concatenate, (pts, nrm, clean, ids))
         if len(pts) < MIN_POINTS:
             raise InputError(f"empty scan: only {len(pts)} valid points in {len(views)} views")
         idx = farthest_point_indices(pts, n_points, rng)
@@ -336,7 +330,7 @@ class Scanner:
         return Scan(points=pts[idx].astype(np.float32), normals=nrm[idx].astype(np.float32), part_ids=ids[idx].astype(np.int16),
                     interior=interior, camera_poses=np.stack([v.X_WC for v in views]), T_NW=np.asarray(self.world.gt.T_NW),
                     part_names=[p.name for p in self.world.gt.parts], joint_positions=self.world.joint_positions(context),
-                    view_errors_mm=np.array([view_error_mm(v) for v in views]), sigma=sigma[idx].astype(np.float32))
+                    view_errors_mm=np.array([view_error_mm(v) for v in views]))
 
     # --- ground-truth interior flags ------------------------------------------------------
     def dome_views(self) -> list[np.ndarray]:

@@ -54,14 +54,6 @@ NORMAL_AGREE_DEG = 60.0  # registration pairs facing farther apart are different
 # under 5e-5 and slid 11 cm along it; at 5e-4 to 8e-4 it still ended 7 cm off, and 1.5e-3 held a fridge view that
 # needed to move (9 -> 20 mm).
 WEAK_INFORMATION = 1e-3
-# A localisation's reference point weighs (sigma_q / sigma)^2 in the ICP, at most 1, then all over their mean (the data's
-# weight against the odometry prior stays as PRIOR_RESIDUAL_SIGMA set it): sigma its depth noise (``Scan.sigma``), sigma_q
-# the reference's TRUSTED_NOISE_PERCENTILE of it. C0's front view stands 2.6 m off (7 mm), its side views about 1 m
-# (1.5 mm). Beside a trash can the head sees its side and top, which pin nothing along its depth, and the front view's
-# points on the can's front edge held the base 11 mm off along it (bench_full62's trash can 5; its lid's fitted hinge
-# 12.7 mm off): weighted, 2.5 mm (trash can 0: 2.2 -> 0.3). The other eleven localisations before that bench's first
-# pulls moved by under 0.5 mm and 0.07 degrees.
-TRUSTED_NOISE_PERCENTILE = 20.0
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
 APPROACH_STEP = 0.03  # m; the steps of ``come_in_along`` where one edge from there collides
@@ -618,13 +610,12 @@ class Executive:
         # The hidden test without normals: a cabinet's inner side wall seen through its open door, 2 cm inside the
         # outer face, then stays in, and its length holds the yaw (left out, storage seed 10 nested ended 0.8
         # degrees off, not 0.4, and missed its inner drawer); a fridge's 4-6 cm wall was left 1 degree off either way.
-        self.correct_belief(self._comparable(view.points, None, c0, moved), _unmoved(c0.points, moved),
-                            None if c0.sigma is None else _unmoved(c0.sigma, moved, c0.points))
+        self.correct_belief(self._comparable(view.points, None, c0, moved), _unmoved(c0.points, moved))
 
-    def correct_belief(self, seen: np.ndarray, reference: np.ndarray, reference_sigma: np.ndarray | None = None) -> np.ndarray:
-        """Register points seen from here (believed frame) to ``reference`` (the frame the robot keeps; its points' depth
-        noise ``reference_sigma`` if known), correct the base belief by it, and return it (4x4, believed frame -> reference frame)."""
-        T = register(seen, reference, prior_sigma=self.drift_sigma, pivot=self.q()[self.base], target_sigma=reference_sigma)
+    def correct_belief(self, seen: np.ndarray, reference: np.ndarray) -> np.ndarray:
+        """Register points seen from here (believed frame) to ``reference`` (the frame the robot keeps), correct
+        the base belief by it, and return it (4x4, believed frame -> reference frame)."""
+        T = register(seen, reference, prior_sigma=self.drift_sigma, pivot=self.q()[self.base])
         self.E = self.E @ np.linalg.inv(T)
         self.q_ref[self.base] = _moved_base(T, self.q_ref[self.base])
         return T
@@ -873,7 +864,7 @@ class Executive:
 
 def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06, source_normals: np.ndarray | None = None,
              target_normals: np.ndarray | None = None, prior_sigma: np.ndarray | None = None,
-             pivot: np.ndarray | None = None, hold_weak: bool = False, target_sigma: np.ndarray | None = None) -> np.ndarray:
+             pivot: np.ndarray | None = None, hold_weak: bool = False) -> np.ndarray:
     """Point-to-plane ICP of ``source`` onto ``target`` in the base's three degrees of freedom (x, y, yaw):
     4x4. Hand-written because Open3D's ICP solves for all six: on a view of one fridge door its fine stages
     tilted the cloud by a degree, and that tilt times the door's height came back as 3 to 10 cm of slide once
@@ -886,8 +877,7 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     direction the clouds leave free (along a flat front) stays where odometry put it. Without a prior, ``hold_weak``
     keeps such a direction where it started instead: each step is cut to the eigen-directions of the information
     matrix that carry at least WEAK_INFORMATION per point (Zhang, Kaess and Singh's degeneracy-aware solution
-    remapping, ICRA 2016); along the others a few mismatched pairs are all that moves the cloud. ``target_sigma``: each
-    target point's depth noise, which weighs its pairs (TRUSTED_NOISE_PERCENTILE)."""
+    remapping, ICRA 2016); along the others a few mismatched pairs are all that moves the cloud."""
     src_cloud = open3d_cloud(source)
     if source_normals is not None:
         src_cloud.normals = o3d.utility.Vector3dVector(np.asarray(source_normals, float))
@@ -902,11 +892,6 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(NORMAL_KNN))
     points, normals = np.asarray(tgt.points), np.asarray(tgt.normals)
     use_normals = facing is not None and source_normals is not None
-    trust = np.ones(len(points))
-    if target_sigma is not None:  # a voxel takes the noise of the target point nearest it
-        sigma = np.asarray(target_sigma, float)[cKDTree(np.asarray(target, float)).query(points)[1]]
-        trust = np.minimum(1.0, (np.percentile(sigma, TRUSTED_NOISE_PERCENTILE) / sigma) ** 2)
-        trust /= trust.mean()
     tree = cKDTree(points)
     centre = src.mean(0)  # turning about the cloud's own centre keeps the yaw and the shift apart
     metres = np.array([1.0, 1.0, np.sqrt(np.mean(np.sum((src[:, :2] - centre[:2]) ** 2, axis=1)))])  # yaw to metres at the radius
@@ -926,7 +911,7 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
             p, n = p[ok], normals[j[ok]]
             r = np.sum((p + centre - points[j[ok]]) * n, axis=1)
             J = np.column_stack([n[:, 0], n[:, 1], (p[:, 0] - x[0]) * n[:, 1] - (p[:, 1] - x[1]) * n[:, 0]])
-            w = stride * trust[j[ok]] / np.maximum(np.abs(r) / (dist / 3), 1.0)  # each used point stands for ``stride``, against the prior
+            w = stride / np.maximum(np.abs(r) / (dist / 3), 1.0)  # each used point stands for ``stride``, against the prior
             H = J.T @ (J * w[:, None])
             step = -np.linalg.solve(H + prior + 1e-9 * np.eye(3), J.T @ (w * r) + prior @ x)
             if hold_weak:

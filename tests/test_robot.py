@@ -177,18 +177,6 @@ def test_localisation_on_a_flat_front_stays_where_odometry_put_it():
     assert np.linalg.norm(error[:2, 3]) < 0.02 and abs(np.arctan2(error[1, 0], error[0, 0])) < np.deg2rad(0.5)
 
 
-def test_localisation_weighs_its_reference_by_the_depth_noise_it_was_seen_with():
-    # The head view beside trash can seed 5 before its lid's pull, and the C0 it localised on (mm; C0's depth noise in um):
-    # the view sees the can's side and top, which pin nothing along its depth (x), and C0's far front view (7 mm of noise)
-    # on the can's front edge held the base 10 mm off along x, and the lid's fitted hinge with it.
-    f = np.load(Path(__file__).parent / "fixtures" / "trashcan_side_localisation.npz")
-    view, c0, c0_sigma = f["view_mm"] / 1000.0, f["c0_mm"] / 1000.0, f["c0_sigma_um"] / 1e6
-    robot = RobotConfig()
-    sigma = np.array([robot.localisation_sigma_xy, robot.localisation_sigma_xy, np.deg2rad(robot.localisation_sigma_yaw_deg)])
-    error = f["E"] @ np.linalg.inv(register(view, c0, prior_sigma=sigma, pivot=f["base"], target_sigma=c0_sigma))
-    assert abs(error[0, 3]) < 0.005 and abs(error[1, 3]) < 0.003 and abs(np.arctan2(error[1, 0], error[0, 0])) < np.deg2rad(0.7)
-
-
 def test_registration_refuses_a_pose_jump_odometry_cannot_make(scanner_of):
     scan, _ = scan_with(scanner_of("refrigerator", 1), {})
     turned = _planar(np.array([0.0, 0.0, np.deg2rad(25.0)]))

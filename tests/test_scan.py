@@ -85,16 +85,6 @@ def test_normals_face_the_cameras_and_noise_is_seeded(scanner_of):
     assert len(a.camera_poses) == 3
 
 
-def test_every_point_carries_the_depth_noise_its_view_saw_it_with(scanner_of):
-    scanner = scanner_of("microwave", 1)
-    scan, _ = scan_with(scanner, {}, seed=3)
-    X = scan.camera_poses
-    depth = np.einsum("vnk,vk->vn", scan.points[None] - X[:, None, :3, 3], X[:, :3, 2])  # along each camera's axis
-    model = scanner.config.noise.sigma(depth)
-    assert np.mean(np.min(np.abs(model - scan.sigma[None]), axis=0) < 1e-6) > 0.99  # one of the views' model at its depth
-    assert scan.sigma.min() > scanner.config.noise.sigma0 and scan.sigma.max() < scanner.config.noise.sigma(4.0)
-
-
 def test_noise_model_can_be_switched_off(scanner_of):
     noisy, _ = scan_with(scanner_of("oven", 1), {})
     clean, _ = scan_with(scanner_of("oven", 1, noise=False), {})
@@ -114,7 +104,6 @@ def test_scan_round_trips_through_npz(scanner_of, tmp_path):
     np.testing.assert_array_equal(back.interior, scan.interior)
     assert back.part_names == scan.part_names and back.joint_positions == pytest.approx(scan.joint_positions)
     np.testing.assert_array_equal(back.view_errors_mm, scan.view_errors_mm)
-    np.testing.assert_array_equal(back.sigma, scan.sigma)
     assert (tmp_path / "scan.ply").stat().st_size > 8192 * 12
     pn = back.points_norm
     assert pn.min() > -0.6 and pn.max() < 1.6
