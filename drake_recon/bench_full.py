@@ -23,7 +23,7 @@ from drake_recon.objects.categories import CATEGORIES, seeds_of
 
 KEYS = ("A_action", "mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end", "E_comp_cd", "E_comp_emd", "E_recon_cd", "E_recon_emd",
         "cd_floor", "emd_floor", "E_mo_dir", "E_mo_pos", "E_mo_pos_at_part", "E_range_deg", "E_range", "interior_coverage", "interior_coverage_revealable",
-        "interior_coverage_sealed", "interior_revealable_share", "twin_cd", "registration_mm", "n_parts_true", "n_parts_found")
+        "interior_coverage_sealed", "interior_revealable_share", "twin_cd", "registration_mm", "pull_frame_mm", "n_parts_true", "n_parts_found")
 # The exterior-only run's figures, by the names the bench gives them.
 BASELINE = {k: "exterior_only_" + k.removeprefix("interior_") for k in ("interior_coverage", "interior_coverage_revealable",
                                                                           "interior_coverage_sealed")}

@@ -256,6 +256,10 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     tp = time.perf_counter()
     rec = exe.pull(action.direction, pull_m, action.normal)
     o.timing["pull_s"] = time.perf_counter() - tp
+    # Evaluation only: how far the frame the robot believed it pulled in lay off the true one at the contact (mm). The
+    # cup path is fitted in that frame, so the fitted joint carries the offset (stop 51: trash can 5's lid, 11.1 mm).
+    E_inv = np.linalg.inv(exe.belief_to_true())
+    entry["pull_frame_mm"] = float(np.linalg.norm(E_inv[:3, :3] @ contact + E_inv[:3, 3] - contact) * 1000)
     o.q_open = world.joint_positions(exe.context)
     # The robot judges the pull by its own cup path, never by the simulator's joint.
     travelled = float(np.sum(np.linalg.norm(np.diff(np.asarray(rec.cup_path), axis=0), axis=1))) if len(rec.cup_path) > 1 else 0.0

@@ -271,6 +271,8 @@ def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartMod
         **truth.coverage_figures([p.mesh for p in state.parts] + [body.mesh]),
         # Evaluation: how far the views of the opened states sat from the truth once registered to C0.
         "registration_mm": _mean([e for r in state.iterations for e in r.get("registration_error_mm", [])]),
+        # ... and how far the frame the robot pulled in lay off the true one at the contact (the fitted joints carry it).
+        "pull_frame_mm": _mean([r["action"]["pull_frame_mm"] for r in state.iterations if "pull_frame_mm" in r.get("action", {})]),
         "twin_cd": twin_check["twin_cd"],
         "twin": twin_check,
         "mesher": config.mesher,

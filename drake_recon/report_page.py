@@ -20,7 +20,8 @@ FIGURES = [("A_action", "A_action", "0.41"), ("mIoU_start", "mIoU start", "0.957
            ("interior_coverage_revealable", "interior coverage, of what an opening reveals", "-"),
            ("interior_coverage_sealed", "interior coverage, of the sealed rest (undersides, closed compartments)", "-"),
            ("interior_revealable_share", "share of the interior an opening reveals", "-"), ("twin_cd", "twin CD, re-simulated (x1e3)", "-"),
-           ("registration_mm", "opened-state views off the truth after registration (mm)", "-")]
+           ("registration_mm", "opened-state views off the truth after registration (mm)", "-"),
+           ("pull_frame_mm", "the robot's believed frame off the truth at the contact during the pulls (mm)", "-")]
 STAGES = ("interactability.png", "segmentation.png", "completion.png", "mesh_error.png")
 
 

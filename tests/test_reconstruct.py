@@ -147,6 +147,8 @@ def test_reconstruct_writes_parts_twin_and_report_and_resumes_a_killed_run(tmp_p
     assert first["mIoU_start"] > 0.9 and first["twin"]["cd_at_100"] < 10
     # The opened state's views were registered to C0 to within a centimetre (measured against the truth).
     assert 0 < first["registration_mm"] < 10
+    # The frame the robot pulled in, localised on C0 first, stood millimetres off the truth, not the odometry's centimetres.
+    assert 0 < first["pull_frame_mm"] < 15
     # The paper's E_mo_pos is the axes' closest approach, so at the door they stand no nearer.
     assert first["E_mo_pos_at_part"] >= first["E_mo_pos"] > 0
     record = json.loads((out / "iter_0" / "iteration.json").read_text())
