@@ -163,7 +163,7 @@ def interact(source: ObjectSource, out: Path, seed: int = 0, pull: PullConfig | 
     c0 = exe.scan_object()
     scan_s = time.perf_counter() - t0
     if c0.missed_views:
-        say(f"no collision-free way to {' or '.join(c0.missed_views)}: C0 from the views the robot could take")
+        say(c0.missed_note("C0"))
     T_NS = scan_frame(c0.points)  # the robot's own normalisation, from its scan, kept as the loop masks parts out
     exe.scale_norm = float(T_NS[0, 0])
 

@@ -85,7 +85,7 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
         say("scan | C0 at rest with the head camera from three viewpoints")
         c0 = exe.scan_object()
         if c0.missed_views:
-            say(f"scan | no collision-free way to {' or '.join(c0.missed_views)}: C0 from the views the robot could take")
+            say(f"scan | {c0.missed_note('C0')}")
         (out / "c0").mkdir(exist_ok=True)
         c0.save(out / "c0")
         scan_picture(c0, out / "c0" / "scan.png", f"C0 of {source.describe()} (colour: true part, for the eye only)")

@@ -284,7 +284,7 @@ class Loop:
                 return None
             if scans[-1].missed_views:
                 o.entry["scan_missed"] = scans[-1].missed_views
-                self.say(f"iter {k} | scan | no collision-free way to {' or '.join(scans[-1].missed_views)}: C1 from the views the robot could take")
+                self.say(f"iter {k} | scan | {scans[-1].missed_note('C1')}")
             return scans[-1]
 
         t0 = time.perf_counter()

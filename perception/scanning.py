@@ -60,6 +60,12 @@ class Scan:
     # The robot's own account: the planned viewpoints it found no collision-free way to, whose views the scan lacks.
     missed_views: list[str] = dc.field(default_factory=list)
 
+    def missed_note(self, name: str) -> str | None:
+        """What a log says of the views the scan ``name`` lacks (``missed_views``), or None where it has them all."""
+        if not self.missed_views:
+            return None
+        return f"no collision-free way to {' or '.join(self.missed_views)}: {name} from the views the robot could take"
+
     @property
     def points_norm(self) -> np.ndarray:
         return self.points @ self.T_NW[:3, :3].T + self.T_NW[:3, 3]

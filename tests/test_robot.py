@@ -257,6 +257,7 @@ def test_a_scan_says_which_viewpoints_the_robot_could_not_reach(object_dirs, mon
     monkeypatch.setattr(Executive, "drive_to_view", lambda self, eye, target: False)
     c0 = exe.scan_object()
     assert c0.missed_views == ["side view 1", "side view 2"]
+    assert c0.missed_note("C0") == "no collision-free way to side view 1 or side view 2: C0 from the views the robot could take"
     assert len(c0.camera_poses) == 1
 
 
