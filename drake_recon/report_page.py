@@ -14,6 +14,7 @@ FIGURES = [("A_action", "A_action", "0.41"), ("mIoU_start", "mIoU start", "0.957
            ("E_recon_cd", "E_recon CD (x1e3)", "0.448"), ("E_recon_emd", "E_recon EMD (x1e2)", "0.999"),
            ("cd_floor", "CD floor (x1e3)", "-"), ("emd_floor", "EMD floor (x1e2)", "-"),
            ("E_mo_dir", "E_mo dir (x1e2)", "2.00"), ("E_mo_pos", "E_mo pos (x1e2)", "1.13"),
+           ("E_mo_pos_at_part", "E_mo pos at the part's centre (x1e2)", "-"),
            ("E_range_deg", "opened angle in C1 off the truth, doors and lids (deg)", "-"),
            ("E_range", "opened length in C1 off the truth, drawers (x1e2)", "-"),
            ("interior_coverage", "interior coverage", "-"),
