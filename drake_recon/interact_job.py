@@ -257,7 +257,7 @@ def execute(exe: Executive, world: World, action: Action, c0: Scan, say, label: 
     rec = exe.pull(action.direction, pull_m, action.normal)
     o.timing["pull_s"] = time.perf_counter() - tp
     # Evaluation only: how far the frame the robot believed it pulled in lay off the true one at the contact (mm). The
-    # cup path is fitted in that frame, so the fitted joint carries the offset (stop 51: trash can 5's lid, 11.1 mm).
+    # cup path is fitted in that frame, so the fitted joint carries the offset (bench_full64's trash can 5: 12.4 mm at its lid).
     E_inv = np.linalg.inv(exe.belief_to_true())
     entry["pull_frame_mm"] = float(np.linalg.norm(E_inv[:3, :3] @ contact + E_inv[:3, 3] - contact) * 1000)
     o.q_open = world.joint_positions(exe.context)

@@ -60,10 +60,8 @@ class Scan:
     # The robot's own account: the planned viewpoints it found no collision-free way to, whose views the scan lacks.
     missed_views: list[str] = dc.field(default_factory=list)
 
-    def missed_note(self, name: str) -> str | None:
-        """What a log says of the views the scan ``name`` lacks (``missed_views``), or None where it has them all."""
-        if not self.missed_views:
-            return None
+    def missed_note(self, name: str) -> str:
+        """What a log says of the views the scan ``name`` lacks (``missed_views``; its callers ask only where there are some)."""
         return f"no collision-free way to {' or '.join(self.missed_views)}: {name} from the views the robot could take"
 
     @property
