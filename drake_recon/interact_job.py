@@ -37,7 +37,7 @@ from perception.scanning import Scan, Scanner
 from perception.systems import InteractionSystem, point_cloud
 from planning.executive import FOLLOW_NO_FURTHER, NO_BASE_POSE, Executive, PullConfig
 from drake_recon.metrics import action_accuracy, axis_errors, n_executed
-from planning.motion_fit import FittedMotion, disturbed, fit_motion
+from planning.motion_fit import FittedMotion, MovedPart, fit_motion
 from planning.opening import OpeningConfig, opening_direction, opening_path
 from planning.scene import PlanningScene
 
@@ -369,7 +369,7 @@ def _oracle_parts(exe: Executive, world: World, gt: GroundTruth, c0: Scan, rng, 
                 # The planner models the outer part as far open as the robot measured it opened.
                 exe.believed_parts[outer.name] = outer.joint.lower + o.fit.range
                 try:
-                    scan = exe.rescan_object(c0, lambda p: disturbed(o.fit, np.asarray(o.entry["point"]), p), INNER_SCAN_POINTS)
+                    scan = exe.rescan_object(c0, MovedPart(o.fit, np.asarray(o.entry["point"])), INNER_SCAN_POINTS)
                 except InputError as e:
                     exe.believed_parts.pop(outer.name)
                     results.extend(_unreached(gt, i, f"no scan with {outer.name} open: {e}") for i in inner)

@@ -32,7 +32,7 @@ from perception.scanning import Scan
 from perception.segmentation_data import END_CLASSES, MOVING, START_CLASSES, motion_vector, pair_labels
 from perception.segmentation_net import SegmentationNet
 from perception.systems import perception_diagram, point_cloud
-from planning.motion_fit import FittedMotion, disturbed, lifted
+from planning.motion_fit import FittedMotion, MovedPart, disturbed, lifted
 from planning.opening import OpeningConfig
 
 # The segmentation must find at least this many moving points in the static cloud (about 8,000) to call it a part:
@@ -277,7 +277,7 @@ class Loop:
             self.say(f"iter {k} | scan | C1 of the opened state" + (", and a view down into the opening the part lifted from"
                                                                     if look_in else ""))
             try:
-                scans.append(exe.rescan_object(self.c0, lambda p: disturbed(o.fit, action.point, p), look_in=look_in))
+                scans.append(exe.rescan_object(self.c0, MovedPart(o.fit, action.point), look_in=look_in))
             except InputError as e:  # no way to a viewpoint: this action gives no part, the run goes on
                 o.entry["scan"] = f"no scan of the opened state: {e}"
                 self.say(f"iter {k} | {o.entry['scan']}")

@@ -29,7 +29,7 @@ from perception.cloud_update import open3d_cloud
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan, Scanner, View, normals_toward
 from planning.control import RobotCommand
-from planning.motion_fit import FittedMotion
+from planning.motion_fit import FittedMotion, MovedPart
 from planning.opening import OpeningConfig
 from planning.scene import JointPath, PlanningScene
 
@@ -459,7 +459,7 @@ class Executive:
         while np.max(np.abs(self.q()[head] - self.q_ref[head])) > HEAD_TOLERANCE and self.now() - t0 < HEAD_PATIENCE:
             self.settle(TICK)
 
-    def rescan_object(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None, n_points: int | None = None,
+    def rescan_object(self, c0: Scan, moved: MovedPart | None = None, n_points: int | None = None,
                       look_in: bool = False) -> Scan:
         """A scan of the object's current state taken like C0: from C0's first viewpoint, then the two
         side views (and with ``look_in`` one from above, ``Scanner.look_in_view``), registered to C0 so that
@@ -506,19 +506,19 @@ class Executive:
         return self.reach_from(q_back, point, approach, c_ref, fold=False)
 
     def _comparable(self, points: np.ndarray, normals: np.ndarray | None, c0: Scan,
-                    moved: Callable[[np.ndarray], np.ndarray] | None) -> np.ndarray:
+                    moved: MovedPart | None) -> np.ndarray:
         """Of a view or scan taken after a part moved, the points C0 has a counterpart for: neither on
         the moved part (``moved``) nor revealed by it (hidden at rest, judged with the points' normals if given).
         A drawer behind an open door, 3 cm behind the front C0 saw, pulled the scan 6 to 11 cm toward
         it; a fridge's inner side walls drew the opened views 9-23 cm off."""
         if moved is None:
             return points
-        keep = ~moved(points)
+        keep = ~moved.marks(points)
         keep[keep] = ~self.scanner.hidden_at_rest(points[keep], c0, None if normals is None else normals[keep])
         return points[keep]
 
     def scan_object(self, n_points: int | None = None, look: bool = True, c0: Scan | None = None,
-                    moved: Callable[[np.ndarray], np.ndarray] | None = None, look_in: bool = False) -> Scan:
+                    moved: MovedPart | None = None, look_in: bool = False) -> Scan:
         """The paper's three-view scan with the head camera: from where the robot stands, then
         from the two front sides of the box it estimates; later views are registered to the first. In a
         scan of an opened state (``c0`` given, ``moved`` marking where the part moved) the views are
@@ -557,7 +557,7 @@ class Executive:
         scan.missed_views = missed
         return scan
 
-    def registered_to(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None, views: list[View]) -> list[View]:
+    def registered_to(self, c0: Scan, moved: MovedPart | None, views: list[View]) -> list[View]:
         """The views of an opened state (the first, then the side views registered to it), each brought into
         C0's frame. First all together, on the points C0 has a counterpart for (``_comparable``), held by the
         odometry prior: the side views start up to 14 cm off (two degrees of yaw, 4 m from a fridge), beyond
@@ -577,10 +577,11 @@ class Executive:
         T0 = _rounds(lambda T: register(_apply(T, together), _unmoved(c0.points, moved),
                                         prior_sigma=self.drift_sigma, pivot=views[0].X_WC[:2, 3]))
         with_normals = [(_apply(T0, p), n @ T0[:3, :3].T) for p, n in zip(thin, thin_normals)]
-        target, target_normals = _unmoved(c0.points, moved), _unmoved(c0.normals, moved, c0.points)
+        target, target_normals, n_carried = _opened_reference(c0, moved)
         Ts, placed = [], []
         for p, n in with_normals[1:]:
-            source, source_normals = _unmoved(p, moved), _unmoved(n, moved, p)
+            # The moved part left out where C0 has no counterpart for it (a drawer's open box)
+            source, source_normals = (p, n) if n_carried else (_unmoved(p, moved), _unmoved(n, moved, p))
             T = _rounds(lambda T: register(_apply(T, source), target, source_normals=source_normals @ T[:3, :3].T,
                                            target_normals=target_normals, hold_weak=True))
             Ts.append(T @ T0)
@@ -592,19 +593,20 @@ class Executive:
                                        hold_weak=True))
         return [_moved_view(view, T_view) for view, T_view in zip(views, [T @ T0, *Ts])]
 
-    def looked_in(self, view: View, placed: list[View], c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None) -> View:
+    def looked_in(self, view: View, placed: list[View], c0: Scan, moved: MovedPart | None) -> View:
         """A look-in view brought into C0's frame: onto what C0 saw and the ``placed`` views of the same opened state,
         which saw its open part and the upper inside too. Of C0 alone it sees little but the moved lid and the
         hidden inside: registered to C0 alone, as a side view is, a trash can's ended 10.3 mm off, this way 2.4 mm."""
         thin, normals = _thinned(view)
         others, others_normals = zip(*map(_thinned, placed))
-        target = np.concatenate([_unmoved(c0.points, moved), *others])
-        target_normals = np.concatenate([_unmoved(c0.normals, moved, c0.points), *others_normals])
+        reference, reference_normals, _ = _opened_reference(c0, moved)
+        target = np.concatenate([reference, *others])
+        target_normals = np.concatenate([reference_normals, *others_normals])
         T = _rounds(lambda T: register(_apply(T, thin), target, source_normals=normals @ T[:3, :3].T, target_normals=target_normals,
                                        prior_sigma=self.drift_sigma, pivot=self.q()[self.base]))
         return _moved_view(view, T)
 
-    def localise(self, c0: Scan, moved: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+    def localise(self, c0: Scan, moved: MovedPart | None = None) -> None:
         """Register a head view to C0 (leaving out what ``moved`` marks) and correct the base belief."""
         view = self.capture()
         # The hidden test without normals: a cabinet's inner side wall seen through its open door, 2 cm inside the
@@ -981,9 +983,19 @@ def _along(s: np.ndarray, values: np.ndarray, at: float) -> np.ndarray:
     return np.array([np.interp(at, s, values[:, k]) for k in range(values.shape[1])])
 
 
-def _unmoved(values: np.ndarray, moved: Callable[[np.ndarray], np.ndarray] | None, points: np.ndarray | None = None) -> np.ndarray:
+def _opened_reference(c0: Scan, moved: MovedPart | None) -> tuple[np.ndarray, np.ndarray, int]:
+    """C0 as the opened state should look where it saw it, points and normals: what did not move, and the door
+    or lid carried by M (``MovedPart.carried``), with how many points were carried."""
+    if moved is None:
+        return c0.points, c0.normals, 0
+    carried, carried_normals = moved.carried(c0.points, c0.normals)
+    return (np.concatenate([_unmoved(c0.points, moved), carried]),
+            np.concatenate([_unmoved(c0.normals, moved, c0.points), carried_normals]), len(carried))
+
+
+def _unmoved(values: np.ndarray, moved: MovedPart | None, points: np.ndarray | None = None) -> np.ndarray:
     """``values`` (of ``points``, by default the points themselves) where ``moved`` does not mark them."""
-    return values if moved is None else values[~moved(values if points is None else points)]
+    return values if moved is None else values[~moved.marks(values if points is None else points)]
 
 
 def _planar(xy_yaw: np.ndarray) -> np.ndarray:

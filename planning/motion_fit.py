@@ -19,6 +19,8 @@ PRISMATIC_CLEAR = 0.015  # m; a drawer's points stand this far in front of where
 CIRCLE_GAIN = 0.25  # the circle's residual must be below this share of the line's (a 28 cm drawer pull that bowed
 # 9 mm passed at 0.5; door arcs of 20 degrees measure below 0.15)
 LIFTED_COS = 0.5  # a part lifted when the contact's travel stood within 60 degrees of straight up
+PART_SLAB = 0.07  # m; a door at rest lies within its thickness behind, and its handle in front of, the plane
+# through its axis and the contact (fridge doors 5 cm thick, handles up to 6.5 cm out)
 
 
 @dc.dataclass
@@ -113,6 +115,33 @@ def disturbed(fit: FittedMotion, start: np.ndarray, points: np.ndarray, margin: 
     phi = np.arctan2(np.cross(u0, v) @ a, v @ u0)
     m = np.deg2rad(margin_deg)
     return (r < 1.3 * r_c + margin) & (phi > -m) & (phi < fit.range + m)
+
+
+@dc.dataclass(frozen=True)
+class MovedPart:
+    """What the fitted motion M says of the part it moved from ``start`` (where the cup first held it)."""
+
+    fit: FittedMotion
+    start: np.ndarray
+
+    def marks(self, points: np.ndarray) -> np.ndarray:
+        """The points that may lie on the part in either state (``disturbed``)."""
+        return disturbed(self.fit, self.start, points)
+
+    def carried(self, points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Of a scan at rest, the points on a door or lid (within PART_SLAB of the plane through its axis and the
+        contact), turned by M over its range to where the part now stands, with their normals. An opened door's
+        free edge faces the camera that faced its front: the one surface of an opened fridge that pins the
+        scan's depth, which its side walls leave free. None of a drawer: its front C0 saw stays in the scan's
+        counterpart (``disturbed`` marks only what stands in front of the contact) and pins the pull's direction."""
+        p = np.asarray(points, float)
+        if self.fit.type == "prismatic":
+            return p[:0], np.asarray(normals, float)[:0]
+        a = self.fit.direction / np.linalg.norm(self.fit.direction)
+        across = np.cross(a, self.start - self.fit.origin)
+        on_part = self.marks(p) & (np.abs((p - self.fit.origin) @ across) < PART_SLAB * np.linalg.norm(across))
+        R = Rotation.from_rotvec(self.fit.range * a)
+        return R.apply(p[on_part] - self.fit.origin) + self.fit.origin, R.apply(np.asarray(normals, float)[on_part])
 
 
 def lifted(fit: FittedMotion, start: np.ndarray) -> bool:

@@ -76,6 +76,21 @@ def test_the_swept_region_holds_the_open_and_closed_door_and_not_the_far_side():
     assert disturbed(drawer, start, np.stack([start + [0.2, 0, 0], start + [0.005, 0.3, 0], start - [0.1, 0, 0]])).tolist() == [True, False, False]
 
 
+def test_the_door_c0_saw_is_carried_to_where_it_opened_and_its_neighbours_stay():
+    from planning.motion_fit import MovedPart
+
+    fit = FittedMotion("revolute", np.zeros(3), np.array([0.0, 0.0, 1.0]), np.pi / 2, 0.0, 0.4)
+    door_face, free_edge = np.array([0.3, -0.01, 0.5]), np.array([0.45, -0.03, 0.5])  # closed along +x, 5 cm thick
+    side_wall = np.array([0.47, -0.1, 0.5])  # the body's far side: in the swept sector (``disturbed``), 10 cm behind the door
+    normals = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    moved = MovedPart(fit, np.array([0.4, 0.0, 0.5]))
+    points, turned = moved.carried(np.stack([door_face, free_edge, side_wall]), normals)
+    np.testing.assert_allclose(points, [[0.01, 0.3, 0.5], [0.03, 0.45, 0.5]], atol=1e-12)
+    np.testing.assert_allclose(turned, [[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], atol=1e-12)  # the free edge now faces +y
+    drawer = MovedPart(FittedMotion("prismatic", np.zeros(3), np.array([1.0, 0.0, 0.0]), 0.3, 0.0, np.inf), np.zeros(3))
+    assert len(drawer.carried(np.stack([door_face]), normals[:1])[0]) == 0
+
+
 def test_the_opening_path_continues_the_fitted_arc_and_line_chunk_by_chunk():
     config = OpeningConfig(chunk_deg=30.0, step_deg=3.0, door_cap_deg=120.0, chunk_m=0.12, step_m=0.015, drawer_max_m=0.3)
     door = FittedMotion("revolute", np.array([0.0, 0.0, 0.5]), np.array([0, 0, 1.0]), 0.6, 0.0, 0.6)

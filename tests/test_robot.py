@@ -14,7 +14,7 @@ from perception.scanning import Scan, Scanner, View, view_error_mm
 from drake_recon.interact_job import Action, execute
 from drake_recon.metrics import action_accuracy
 from planning.executive import NO_BASE_POSE, Executive, _planar, register
-from planning.motion_fit import FittedMotion, disturbed
+from planning.motion_fit import FittedMotion, MovedPart
 from planning.scene import PlanningScene
 from conftest import scan_with
 
@@ -195,7 +195,7 @@ def test_the_planner_closes_a_part_it_is_no_longer_told_is_open(robot_world):
     assert joint.GetOnePosition(scene.plant_context) == pytest.approx(door.joint.lower)
 
 
-@pytest.mark.parametrize("seed, limits_mm", [(5, (15.0, 15.0, 15.0)), (0, (15.0, 15.0, 40.0))])
+@pytest.mark.parametrize("seed, limits_mm", [(5, (10.0, 10.0, 10.0)), (0, (10.0, 10.0, 10.0))])
 def test_the_views_of_an_opened_fridge_do_not_slide_along_its_side_walls(object_dirs, seed, limits_mm):
     # Refrigerators seed 5 and 0, their doors opened (noise seeds 5 and 0): the opened state's three head views,
     # thinned as the registration thins them, and 2,000 of each view's points with where they truly lie (mm).
@@ -204,6 +204,8 @@ def test_the_views_of_an_opened_fridge_do_not_slide_along_its_side_walls(object_
     # in the run, and to 30 and 27 here (the points rounded to mm); with it they end 12 and 10 (10 and 8 with hold_weak).
     # Seed 0: the third view sees the hinge-side wall, which leaves its depth free; registered on its own it slid
     # from 98 mm off (after the side-to-first step) to 85; held along that direction (hold_weak) it ends 25.
+    # With the door C0 saw carried by M into the reference (``MovedPart.carried``), whose free edge faces the depth
+    # the walls leave free: seed 5 10.1 / 7.4 / 12.7 -> 7.4 / 3.6 / 9.6, seed 0 4.8 / 5.1 / 24.1 -> 6.2 / 4.8 / 6.6.
     f = np.load(Path(__file__).parent / "fixtures" / f"opened_fridge{seed}_views.npz")
     world = build_world(Scenario(object_dir=str(object_dirs("refrigerator", seed)), robot=RobotConfig(enabled=True)))
     exe = Executive(world, PlanningScene(world), Scanner(world), np.random.default_rng(0))
@@ -212,7 +214,7 @@ def test_the_views_of_an_opened_fridge_do_not_slide_along_its_side_walls(object_
               np.zeros(len(f["c0_normals"]), bool), f["c0_camera_poses"], np.eye(4), ["body"], {})
     fit = FittedMotion(str(f["fit_type"]), f["fit_origin"], f["fit_direction"], float(f["fit_range"]), 0.0, np.inf)
     views = [View(mm(f"view{k}_mm"), mm(f"view{k}_mm"), np.zeros(len(f[f"view{k}_mm"]), int), X) for k, X in enumerate(f["X_WC"])]
-    placed = exe.registered_to(c0, lambda p: disturbed(fit, f["contact"], p), views)
+    placed = exe.registered_to(c0, MovedPart(fit, f["contact"]), views)
     for k, (view, done, limit) in enumerate(zip(views, placed, limits_mm)):
         T = done.X_WC @ np.linalg.inv(view.X_WC)
         check = View(mm(f"check{k}_clean_mm"), mm(f"check{k}_points_mm") @ T[:3, :3].T + T[:3, 3], np.zeros(0, int), done.X_WC)
@@ -272,7 +274,7 @@ def test_an_open_lid_is_also_scanned_from_above_into_its_bin(object_dirs):
     world.set_open_fractions(exe.context, {"lid_0": 0.9})
     fit = FittedMotion("revolute", np.asarray(lid.origin_world), np.asarray(lid.direction_world), 0.9 * (lid.upper - lid.lower), 0.0, 0.3)
     contact = np.array([c0.points[:, 0].max(), 0.0, c0.points[:, 2].max()])
-    c1 = exe.rescan_object(c0, lambda p: disturbed(fit, contact, p), look_in=True)
+    c1 = exe.rescan_object(c0, MovedPart(fit, contact), look_in=True)
     assert len(c1.camera_poses) == 4 and c1.missed_views == []
     assert -c1.camera_poses[3][2, 2] > np.sin(np.deg2rad(50.0))  # its optical axis, 60 degrees down
     assert c1.view_errors_mm.max() < 5.0
