@@ -54,6 +54,12 @@ NORMAL_AGREE_DEG = 60.0  # registration pairs facing farther apart are different
 # under 5e-5 and slid 11 cm along it; at 5e-4 to 8e-4 it still ended 7 cm off, and 1.5e-3 held a fridge view that
 # needed to move (9 -> 20 mm).
 WEAK_INFORMATION = 1e-3
+# A ``register`` pair on a part carried by M (``MovedPart.carried``) weighs this much of a pair on what did not move:
+# the carried part sits where the frame the robot pulled in put it (0.4 to 37 mm off on bench_full65's pulls). Replayed
+# on the opened states of refrigerators 0 and 5, refrigerator 0's oracle draw and storage 5's door, the views' mean
+# error went (mm) at 1: 8.3 / 6.9 / 41.2 / 8.5; 0.5: 8.6 / 6.5 / 17.9 / 8.4; 0.25: 4.8 / 7.4 / 18.8 / 5.0; 0.1: 26.9 /
+# 27.9 / 14.1 / 2.6 (an opened fridge's depth falls back below WEAK_INFORMATION and is held); none: 32.5 / 43.0 / 18.9 / 9.4.
+CARRIED_WEIGHT = 0.25
 BACK_OFF = 0.8  # m the base backs away from an opened part before it turns or folds the arm
 APPROACH_OUT = 0.15  # m; the arm first goes this much farther out along the approach axis
 APPROACH_STEP = 0.03  # m; the steps of ``come_in_along`` where one edge from there collides
@@ -464,8 +470,8 @@ class Executive:
         """A scan of the object's current state taken like C0: from C0's first viewpoint, then the two
         side views (and with ``look_in`` one from above, ``Scanner.look_in_view``), registered to C0 so that
         both scans share a frame. ``moved`` marks the points that may lie on the part just moved
-        (``motion_fit.disturbed``): they differ between the states and stay out of the registration (with
-        them, an open fridge door turned the scan by degrees)."""
+        (``MovedPart.marks``): they differ between the states, and C0's stay out of the registration where they
+        stood at rest (with them, an open fridge door turned the scan by degrees); a door's come back carried by M."""
         eye, target = c0.camera_poses[0][:3, 3], (c0.points.min(0) + c0.points.max(0)) / 2
         # The planner's object is closed, but the part just pulled stands open beside the arm: back
         # straight away from it, fold the arm, drive straight out from the object's front to the
@@ -563,8 +569,10 @@ class Executive:
         odometry prior: the side views start up to 14 cm off (two degrees of yaw, 4 m from a fridge), beyond
         ICP's reach on the little they share with C0. Then one by one, each held where the points leave it free
         (``hold_weak``): a side view sees the body's side walls, which did not move, and goes to C0 on its own
-        (the moved part left out, pairs facing apart dropped: an inner wall seen through the opening lies a
-        wall's thickness behind the outer face C0 saw, facing the other way); the first view looks into the
+        (pairs facing apart dropped: an inner wall seen through the opening lies a wall's thickness behind the
+        outer face C0 saw, facing the other way), with a door or lid C0 saw carried by M (``MovedPart.carried``,
+        weighed CARRIED_WEIGHT), whose free edge is the one face of an opened fridge that pins the depth its side
+        walls leave free (bench_full64's two fridges' views ended 31-52 mm off along it). The first view looks into the
         opening and shares little with C0, so it goes to C0 plus the side views, which saw the same open part
         and interior. Before the prior and the hold, on one pull each of an oven, two dishwashers, a microwave,
         two fridges and a table, the two steps left the views 3.6 mm off on average (largest 16), against 32
@@ -577,20 +585,21 @@ class Executive:
         T0 = _rounds(lambda T: register(_apply(T, together), _unmoved(c0.points, moved),
                                         prior_sigma=self.drift_sigma, pivot=views[0].X_WC[:2, 3]))
         with_normals = [(_apply(T0, p), n @ T0[:3, :3].T) for p, n in zip(thin, thin_normals)]
-        target, target_normals, n_carried = _opened_reference(c0, moved)
+        target, target_normals = _unmoved(c0.points, moved), _unmoved(c0.normals, moved, c0.points)
+        carried = None if moved is None else moved.carried(c0.points, c0.normals)
         Ts, placed = [], []
         for p, n in with_normals[1:]:
             # The moved part left out where C0 has no counterpart for it (a drawer's open box)
-            source, source_normals = (p, n) if n_carried else (_unmoved(p, moved), _unmoved(n, moved, p))
+            source, source_normals = (p, n) if carried is not None else (_unmoved(p, moved), _unmoved(n, moved, p))
             T = _rounds(lambda T: register(_apply(T, source), target, source_normals=source_normals @ T[:3, :3].T,
-                                           target_normals=target_normals, hold_weak=True))
+                                           target_normals=target_normals, hold_weak=True, carried=carried))
             Ts.append(T @ T0)
             placed.append((_apply(T, p), n @ T[:3, :3].T))  # the whole view: its open part is the first view's too
         p, n = with_normals[0]
         target = np.concatenate([target, *(q for q, _ in placed)])
         target_normals = np.concatenate([target_normals, *(qn for _, qn in placed)])
         T = _rounds(lambda T: register(_apply(T, p), target, source_normals=n @ T[:3, :3].T, target_normals=target_normals,
-                                       hold_weak=True))
+                                       hold_weak=True, carried=carried))
         return [_moved_view(view, T_view) for view, T_view in zip(views, [T @ T0, *Ts])]
 
     def looked_in(self, view: View, placed: list[View], c0: Scan, moved: MovedPart | None) -> View:
@@ -599,11 +608,11 @@ class Executive:
         hidden inside: registered to C0 alone, as a side view is, a trash can's ended 10.3 mm off, this way 2.4 mm."""
         thin, normals = _thinned(view)
         others, others_normals = zip(*map(_thinned, placed))
-        reference, reference_normals, _ = _opened_reference(c0, moved)
-        target = np.concatenate([reference, *others])
-        target_normals = np.concatenate([reference_normals, *others_normals])
+        target = np.concatenate([_unmoved(c0.points, moved), *others])
+        target_normals = np.concatenate([_unmoved(c0.normals, moved, c0.points), *others_normals])
         T = _rounds(lambda T: register(_apply(T, thin), target, source_normals=normals @ T[:3, :3].T, target_normals=target_normals,
-                                       prior_sigma=self.drift_sigma, pivot=self.q()[self.base]))
+                                       prior_sigma=self.drift_sigma, pivot=self.q()[self.base],
+                                       carried=None if moved is None else moved.carried(c0.points, c0.normals)))
         return _moved_view(view, T)
 
     def localise(self, c0: Scan, moved: MovedPart | None = None) -> None:
@@ -866,7 +875,8 @@ class Executive:
 
 def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06, source_normals: np.ndarray | None = None,
              target_normals: np.ndarray | None = None, prior_sigma: np.ndarray | None = None,
-             pivot: np.ndarray | None = None, hold_weak: bool = False) -> np.ndarray:
+             pivot: np.ndarray | None = None, hold_weak: bool = False,
+             carried: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Point-to-plane ICP of ``source`` onto ``target`` in the base's three degrees of freedom (x, y, yaw):
     4x4. Hand-written because Open3D's ICP solves for all six: on a view of one fridge door its fine stages
     tilted the cloud by a degree, and that tilt times the door's height came back as 3 to 10 cm of slide once
@@ -879,20 +889,19 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     direction the clouds leave free (along a flat front) stays where odometry put it. Without a prior, ``hold_weak``
     keeps such a direction where it started instead: each step is cut to the eigen-directions of the information
     matrix that carry at least WEAK_INFORMATION per point (Zhang, Kaess and Singh's degeneracy-aware solution
-    remapping, ICRA 2016); along the others a few mismatched pairs are all that moves the cloud."""
+    remapping, ICRA 2016); along the others a few mismatched pairs are all that moves the cloud. ``carried``
+    (points, normals): more target, on a part that moved, its pairs weighed CARRIED_WEIGHT."""
     src_cloud = open3d_cloud(source)
     if source_normals is not None:
         src_cloud.normals = o3d.utility.Vector3dVector(np.asarray(source_normals, float))
     src_cloud = src_cloud.voxel_down_sample(0.005)
     src, src_n = np.asarray(src_cloud.points), _unit(np.asarray(src_cloud.normals))
-    tgt = open3d_cloud(target)
-    if target_normals is not None:
-        tgt.normals = o3d.utility.Vector3dVector(np.asarray(target_normals, float))
-    tgt = tgt.voxel_down_sample(0.005)
-    # The oriented normals (averaged per voxel); the fitted ones below have no side.
-    facing = _unit(np.asarray(tgt.normals)) if target_normals is not None else None
-    tgt.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(NORMAL_KNN))
-    points, normals = np.asarray(tgt.points), np.asarray(tgt.normals)
+    points, normals, facing = _reference(target, target_normals)
+    weights = np.ones(len(points))
+    if carried is not None:
+        more = _reference(*carried)
+        points, normals, facing = (np.concatenate([a, b]) for a, b in zip((points, normals, facing), more))
+        weights = np.concatenate([weights, np.full(len(more[0]), CARRIED_WEIGHT)])
     use_normals = facing is not None and source_normals is not None
     tree = cKDTree(points)
     centre = src.mean(0)  # turning about the cloud's own centre keeps the yaw and the shift apart
@@ -913,7 +922,7 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
             p, n = p[ok], normals[j[ok]]
             r = np.sum((p + centre - points[j[ok]]) * n, axis=1)
             J = np.column_stack([n[:, 0], n[:, 1], (p[:, 0] - x[0]) * n[:, 1] - (p[:, 1] - x[1]) * n[:, 0]])
-            w = stride / np.maximum(np.abs(r) / (dist / 3), 1.0)  # each used point stands for ``stride``, against the prior
+            w = weights[j[ok]] * stride / np.maximum(np.abs(r) / (dist / 3), 1.0)  # each used point stands for ``stride``, against the prior
             H = J.T @ (J * w[:, None])
             step = -np.linalg.solve(H + prior + 1e-9 * np.eye(3), J.T @ (w * r) + prior @ x)
             if hold_weak:
@@ -928,6 +937,18 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     if np.linalg.norm(T[:2, 3]) > MAX_SHIFT or abs(np.degrees(x[2])) > MAX_YAW_DEG:
         return np.eye(4)
     return T
+
+
+def _reference(points: np.ndarray, normals: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A registration's target on a 5 mm grid: its points, their fitted normals, and the oriented ones if given."""
+    cloud = open3d_cloud(points)
+    if normals is not None:
+        cloud.normals = o3d.utility.Vector3dVector(np.asarray(normals, float))
+    cloud = cloud.voxel_down_sample(0.005)
+    # The oriented normals (averaged per voxel); the fitted ones below have no side.
+    facing = _unit(np.asarray(cloud.normals)) if normals is not None else None
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(NORMAL_KNN))
+    return np.asarray(cloud.points), np.asarray(cloud.normals), facing
 
 
 def _prior_information(sigma: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -981,16 +1002,6 @@ def _arc_length(path: np.ndarray) -> np.ndarray:
 def _along(s: np.ndarray, values: np.ndarray, at: float) -> np.ndarray:
     """Linear interpolation of per-sample ``values`` (N, k) at arc length ``at``."""
     return np.array([np.interp(at, s, values[:, k]) for k in range(values.shape[1])])
-
-
-def _opened_reference(c0: Scan, moved: MovedPart | None) -> tuple[np.ndarray, np.ndarray, int]:
-    """C0 as the opened state should look where it saw it, points and normals: what did not move, and the door
-    or lid carried by M (``MovedPart.carried``), with how many points were carried."""
-    if moved is None:
-        return c0.points, c0.normals, 0
-    carried, carried_normals = moved.carried(c0.points, c0.normals)
-    return (np.concatenate([_unmoved(c0.points, moved), carried]),
-            np.concatenate([_unmoved(c0.normals, moved, c0.points), carried_normals]), len(carried))
 
 
 def _unmoved(values: np.ndarray, moved: MovedPart | None, points: np.ndarray | None = None) -> np.ndarray:

@@ -128,7 +128,7 @@ class MovedPart:
         """The points that may lie on the part in either state (``disturbed``)."""
         return disturbed(self.fit, self.start, points)
 
-    def carried(self, points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def carried(self, points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Of a scan at rest, the points on a door or lid (within PART_SLAB of the plane through its axis and the
         contact), turned by M over its range to where the part now stands, with their normals. An opened door's
         free edge faces the camera that faced its front: the one surface of an opened fridge that pins the
@@ -136,7 +136,7 @@ class MovedPart:
         counterpart (``disturbed`` marks only what stands in front of the contact) and pins the pull's direction."""
         p = np.asarray(points, float)
         if self.fit.type == "prismatic":
-            return p[:0], np.asarray(normals, float)[:0]
+            return None
         a = self.fit.direction / np.linalg.norm(self.fit.direction)
         across = np.cross(a, self.start - self.fit.origin)
         on_part = self.marks(p) & (np.abs((p - self.fit.origin) @ across) < PART_SLAB * np.linalg.norm(across))
