@@ -899,9 +899,10 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     points, normals, facing = _reference(target, target_normals)
     weights = np.ones(len(points))
     if carried is not None:
-        more = _reference(*carried)
-        points, normals, facing = (np.concatenate([a, b]) for a, b in zip((points, normals, facing), more))
-        weights = np.concatenate([weights, np.full(len(more[0]), CARRIED_WEIGHT)])
+        more_points, more_normals, more_facing = _reference(*carried)
+        points, normals = np.concatenate([points, more_points]), np.concatenate([normals, more_normals])
+        facing = None if facing is None else np.concatenate([facing, more_facing])
+        weights = np.concatenate([weights, np.full(len(more_points), CARRIED_WEIGHT)])
     use_normals = facing is not None and source_normals is not None
     tree = cKDTree(points)
     centre = src.mean(0)  # turning about the cloud's own centre keeps the yaw and the shift apart

@@ -133,13 +133,16 @@ class MovedPart:
         contact), turned by M over its range to where the part now stands, with their normals. An opened door's
         free edge faces the camera that faced its front: the one surface of an opened fridge that pins the
         scan's depth, which its side walls leave free. None of a drawer: its front C0 saw stays in the scan's
-        counterpart (``disturbed`` marks only what stands in front of the contact) and pins the pull's direction."""
+        counterpart (``disturbed`` marks only what stands in front of the contact) and pins the pull's direction.
+        None too where no point lies on the part."""
         p = np.asarray(points, float)
         if self.fit.type == "prismatic":
             return None
         a = self.fit.direction / np.linalg.norm(self.fit.direction)
         across = np.cross(a, self.start - self.fit.origin)
         on_part = self.marks(p) & (np.abs((p - self.fit.origin) @ across) < PART_SLAB * np.linalg.norm(across))
+        if not on_part.any():
+            return None
         R = Rotation.from_rotvec(self.fit.range * a)
         return R.apply(p[on_part] - self.fit.origin) + self.fit.origin, R.apply(np.asarray(normals, float)[on_part])
 

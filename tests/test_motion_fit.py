@@ -89,6 +89,7 @@ def test_the_door_c0_saw_is_carried_to_where_it_opened_and_its_neighbours_stay()
     np.testing.assert_allclose(turned, [[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], atol=1e-12)  # the free edge now faces +y
     drawer = MovedPart(FittedMotion("prismatic", np.zeros(3), np.array([1.0, 0.0, 0.0]), 0.3, 0.0, np.inf), np.zeros(3))
     assert drawer.carried(np.stack([door_face]), normals[:1]) is None
+    assert moved.carried(np.stack([side_wall]), normals[2:]) is None  # nothing on the door
 
 
 def test_the_opening_path_continues_the_fitted_arc_and_line_chunk_by_chunk():
