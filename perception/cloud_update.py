@@ -99,6 +99,24 @@ def labels_the_motion_allows(c0: Cloud, c1: Cloud, labels1: np.ndarray, joint_ty
     return labels, len(off)
 
 
+def start_labels_the_motion_allows(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str,
+                                   direction: np.ndarray) -> tuple[np.ndarray, int]:
+    """C0's labels with the points outside the outline of the drawer C1 shows opened (``_behind_outline``,
+    seen along its axis) made static, and how many. A drawer slides along its axis, so its front's outline is
+    the same in both states, and the opened front faces the camera that saw it at rest. The network stretched
+    storage seed 5's upper drawer 7 cm down over the door below it (200 static points of 880 labelled moving;
+    this takes 90 of them off it and no point of the drawer). A door's rest pose is left to the network: turned
+    open, its outer face can face no camera (a dishwasher's faces the floor), so C1 need not show it."""
+    moving = np.flatnonzero(labels0 == MOVING)
+    p1 = c1.points[labels1 == MOVING]
+    if joint_type != "prismatic" or len(p1) < 30:
+        return labels0, 0
+    off = moving[~_behind_outline(c0.points[moving], p1, direction)]
+    labels = labels0.copy()
+    labels[off] = STATIC
+    return labels, len(off)
+
+
 def undo_motion(cloud: Cloud, joint_type: str, origin: np.ndarray, direction: np.ndarray, amount: float) -> Cloud:
     """Move points of the opened state back to the rest pose: the fitted motion, inverted."""
     d = np.asarray(direction, float) / np.linalg.norm(direction)

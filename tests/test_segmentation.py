@@ -12,7 +12,8 @@ from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
 from perception.cloud_update import (PANEL_THICKNESS, Cloud, dominant_plane, door_fittings, labels_the_motion_allows, masked_exterior,
-                                     merge, opened_amount, panel_angle, part_cloud, undo_motion, update_static)
+                                     merge, opened_amount, panel_angle, part_cloud, start_labels_the_motion_allows, undo_motion,
+                                     update_static)
 from perception.segmentation_data import MOVING, REVEALED, STATIC, SegmentationDataConfig, make_pair, object_pairs
 from perception.segmentation_net import VARIANTS, VOTE_DRAWS, SegmentationNet, SegmentationNetConfig, vote
 from perception.systems import SegmentationSystem, point_cloud
@@ -305,6 +306,28 @@ def test_c1_points_a_drawer_cannot_have_carried_are_taken_off_it():
     # A door's rest pose is the network's: its points move by the angle's error times their reach.
     door_labels, n_door = labels_the_motion_allows(c0, c1, labels1, "revolute", np.zeros(3), [0, 0, 1.0], 1.5)
     assert n_door == 0 and (door_labels == MOVING).all()
+
+
+def test_c0_points_outside_the_opened_drawers_outline_are_taken_off_it():
+    rng = np.random.default_rng(5)
+    # C0: a drawer's front at x = 0.3 (z 0.6-0.7) over a door (z 0.2-0.58); the network took the door's top 7 cm for the drawer.
+    drawer = np.column_stack([np.full(300, 0.3), rng.uniform(0, 0.5, 300), rng.uniform(0.6, 0.7, 300)])
+    door = np.column_stack([np.full(400, 0.3), rng.uniform(0, 0.5, 400), rng.uniform(0.2, 0.58, 400)])
+    c0 = Cloud(np.vstack([drawer, door]), np.tile([1.0, 0, 0], (700, 1)))
+    labels0 = np.r_[np.full(300, MOVING), np.where(door[:, 2] > 0.51, MOVING, STATIC)]
+    # C1: the drawer pulled 0.3 out, its front and floor labelled moving; the door where it was, static.
+    floor = np.column_stack([rng.uniform(-0.2, 0.3, 300), rng.uniform(0, 0.5, 300), np.full(300, 0.62)]) + [0.3, 0, 0]
+    c1 = Cloud(np.vstack([drawer + [0.3, 0, 0], floor, door]), np.tile([1.0, 0, 0], (1000, 1)))
+    labels1 = np.r_[np.full(600, MOVING), np.full(400, STATIC)]
+    labels, n_off = start_labels_the_motion_allows(c0, labels0, c1, labels1, "prismatic", [1.0, 0, 0])
+    assert (labels[:300] == MOVING).all()  # the drawer's own front stays on it
+    strip = door[:, 2] > 0.51
+    far = strip & (door[:, 2] < 0.6 - 0.021)  # more than the margin below the opened front's outline
+    assert (labels[300:][far] == STATIC).all() and n_off >= far.sum() > 50
+    assert (labels[300:][~strip] == STATIC).all() and (labels0[300:][strip] == MOVING).all()  # the network's labels are left as they were
+    # A door opened can turn its outer face from every camera: its rest labels are the network's.
+    door_labels, n_door = start_labels_the_motion_allows(c0, labels0, c1, labels1, "revolute", [0, 0, 1.0])
+    assert n_door == 0 and (door_labels == labels0).all()
 
 
 def test_update_removes_the_part_adds_the_revealed_interior_and_deduplicates():
