@@ -112,6 +112,8 @@ def start_labels_the_motion_allows(c0: Cloud, labels0: np.ndarray, c1: Cloud, la
     if joint_type != "prismatic" or len(p1) < 30:
         return labels0, 0
     off = moving[~_behind_outline(c0.points[moving], p1, direction)]
+    if 2 * len(off) > len(moving):  # C1 shows under half of the drawer (a view it missed): it tells about C1, not C0's labels
+        return labels0, 0
     labels = labels0.copy()
     labels[off] = STATIC
     return labels, len(off)

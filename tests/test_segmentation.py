@@ -325,6 +325,10 @@ def test_c0_points_outside_the_opened_drawers_outline_are_taken_off_it():
     far = strip & (door[:, 2] < 0.6 - 0.021)  # more than the margin below the opened front's outline
     assert (labels[300:][far] == STATIC).all() and n_off >= far.sum() > 50
     assert (labels[300:][~strip] == STATIC).all() and (labels0[300:][strip] == MOVING).all()  # the network's labels are left as they were
+    # An opened state that shows under half of the drawer (here its front's top 2 cm) says nothing of C0's labels.
+    top = np.r_[drawer[:, 2] > 0.68, np.zeros(700, bool)]
+    same, n_same = start_labels_the_motion_allows(c0, labels0, c1, np.where(top, MOVING, STATIC), "prismatic", [1.0, 0, 0])
+    assert n_same == 0 and (same == labels0).all()
     # A door opened can turn its outer face from every camera: its rest labels are the network's.
     door_labels, n_door = start_labels_the_motion_allows(c0, labels0, c1, labels1, "revolute", [0, 0, 1.0])
     assert n_door == 0 and (door_labels == labels0).all()
