@@ -256,7 +256,6 @@ def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartMod
         "n_parts_true": n_true,
         "n_parts_found": len(found),
         "n_parts_spurious": sum(1 for p in state.parts if p.true_part is None),
-        "n_parts_behind_left": sum(1 for r in state.iterations if r.get("part_behind")),  # the loop flagged, did not open
         "stop_reason": stop,
         "T_a": loop.selection.T_a,
         **{k: _mean([s[k] for s in segs]) for k in ("mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end")},

@@ -29,7 +29,7 @@ from perception.interaction_net import InteractionNet
 from perception.meshing import DEFAULT_MESHER, as_plates, mesh_cloud
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan
-from perception.segmentation_data import END_CLASSES, MOVING, REVEALED, START_CLASSES, motion_vector, pair_labels
+from perception.segmentation_data import END_CLASSES, MOVING, START_CLASSES, motion_vector, pair_labels
 from perception.segmentation_net import SegmentationNet
 from perception.systems import perception_diagram, point_cloud
 from planning.motion_fit import FittedMotion, MovedPart, disturbed, lifted
@@ -264,20 +264,6 @@ class Loop:
         np.savez_compressed(iter_dir / "interactability.npz", points=pts, I=I, directions=D)
         return action, f"I = {action.score:.2f}, {n_hot} hot points"
 
-    def hot_behind(self, C1: Cloud, L1: np.ndarray, k: int) -> int:
-        """How many of the opened state's revealed points the interaction map puts over T_a, on C1 without the part
-        that moved and inside the rest scan's box: a part behind the opened one (a drawer behind a door). The map
-        learned on closed exteriors, yet on the opened doors of storage seeds 0, 5 and 10 nested it put 68-184 of
-        4,096 points on the inner drawer and at most 4 elsewhere, on seven other opened states none (README, stop 53)."""
-        p = _apply(self.T_IS, C1.points)
-        inside = np.flatnonzero((L1 != MOVING) & np.all((p >= 0) & (p <= 1), axis=1))
-        if not len(inside):
-            return 0
-        # Its own draw, so that the loop's generator, and with it every later draw, stays as without this look.
-        idx = inside[farthest_point_indices(p[inside], PAPER.n_points, np.random.default_rng(k))]
-        I, _ = self.perception.interactability(p[idx], C1.normals[idx])
-        return len(np.unique(idx[(I > self.loop.selection.T_a) & (L1[idx] == REVEALED)]))  # a draw tops a small cloud up by repeats
-
     def iterate(self, state: LoopState, action: Action, k: int) -> dict:
         """One action: pull, fit, scan the opened state, segment, reconstruct the part, restore, update."""
         exe, world = self.exe, self.world
@@ -346,12 +332,6 @@ class Loop:
         if n_off:
             self.say(f"iter {k} | segmentation | {n_off} points of C1 labelled moving lie outside the object at rest once moved back: "
                      "relabelled static or revealed")
-        if not self.perception.oracle:
-            record["revealed_hot"] = self.hot_behind(C1, L1, k)
-            if record["revealed_hot"] >= self.loop.selection.T_c:
-                record["part_behind"] = (f"the interaction map puts {record['revealed_hot']} of the revealed interior's points over "
-                                         f"T_a: a part may stand behind this one, left (the loop does not hold a part open for another)")
-                self.say(f"iter {k} | segmentation | {record['part_behind']}")
         segmentation_picture(self.to_norm(S.points), self.to_norm(c1.points), (L0, L1), (t0_labels, t1_labels),
                              self.to_norm(self.c0.camera_poses[0][:3, 3]), iter_dir / "segmentation.png", f"iteration {k}")
         self.clock("segmentation", t0)

@@ -44,17 +44,14 @@ def write_report_page(out: Path, report: dict) -> Path:
     for r in report["iterations"]:
         it = out / f"iter_{r['iteration']}"
         again = f", {r['repeats']} again: merged with its earlier pull" if r.get("repeats") else ""
-        for note in ("warning", "part_behind"):
-            if r.get(note):
-                again += f"; {r[note]}"
+        if r.get("warning"):
+            again += f"; {r['warning']}"
         what = html.escape(f"iteration {r['iteration']}: {r.get('result', '')}{again} (opened in truth: {r.get('opened_part')})")
         gallery.append(f"<tr><th colspan=4 style='text-align:left'>{what}</th></tr><tr>{''.join(_img(it / s) for s in STAGES)}</tr>")
     stop_map = (f"<h2>The map the loop stopped on</h2><table><tr>{_img(out / 'final_map.png')}</tr></table>\n"
                 if (out / "final_map.png").is_file() else "")
     n_skipped = report["n_skipped_unreachable"]
     skipped = f", {n_skipped} more skipped (no base pose reaches them)" if n_skipped else ""
-    n_behind = report.get("n_parts_behind_left", 0)
-    skipped += f"; {n_behind} opened part(s) showed another behind them, left unopened" if n_behind else ""
     page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>drake-recon: {html.escape(report['object'])}</title>
 <style>body{{font-family:sans-serif;max-width:1400px;margin:auto}} table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:4px;vertical-align:top}}</style></head><body>

@@ -2,13 +2,11 @@ import dataclasses as dc
 import json
 import shutil
 import xml.etree.ElementTree as ET
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import trimesh
 
-from conftest import scan_with
 from drake_recon.cli import main
 from drake_recon.errors import InputError
 from drake_recon.evaluation import Truth
@@ -16,18 +14,14 @@ from drake_recon.interact_job import LoopConfig
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.objects.source import ObjectSource
 from drake_recon.reconstruct_job import reconstruct
-from drake_recon.reconstruction import (CONTACT_OFF_PART, Loop, LoopState, ModelFiles, PartModel, ReconstructConfig, cloud_of, off_part,
-                                        repeated_part)
+from drake_recon.reconstruction import CONTACT_OFF_PART, LoopState, ModelFiles, PartModel, ReconstructConfig, off_part, repeated_part
 from drake_recon.twin import check_twin, write_twin
 from perception.action_selection import SelectionConfig
 from perception.cloud_update import Cloud
-from perception.interaction_data import scan_frame
-from perception.interaction_net import InteractionNet
-from perception.segmentation_data import pair_labels
 from planning.motion_fit import FittedMotion
 
 REPORT_KEYS = {"A_action", "mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end", "E_comp_cd", "E_comp_emd", "E_recon_cd",
-               "E_recon_emd", "E_mo_dir", "E_mo_pos", "E_mo_pos_at_part", "interior_coverage", "twin_cd", "n_parts_true", "n_parts_found", "n_parts_behind_left", "timing",
+               "E_recon_emd", "E_mo_dir", "E_mo_pos", "E_mo_pos_at_part", "interior_coverage", "twin_cd", "n_parts_true", "n_parts_found", "timing",
                "object_source", "object_scale", "object_pose_world"}
 
 
@@ -85,21 +79,6 @@ def test_a_part_found_away_from_where_the_cup_held_is_flagged():
     assert off_part(np.array([0.503, 0.2, 0.15]), front) == (pytest.approx(0.003), None)  # held on the part found
     d, warning = off_part(np.array([0.5, 0.2, 0.36]), front)  # 6 cm above it: the segmentation missed the half the cup held
     assert d == pytest.approx(0.06) and d > CONTACT_OFF_PART and "60 mm" in warning
-
-
-@pytest.mark.parametrize("variant, behind", [("nested", True), ("default", False)])
-def test_the_map_on_an_opened_door_finds_the_drawer_behind_it_and_nothing_where_there_is_none(scanner_of, variant, behind):
-    scanner = scanner_of("storage", 0, variant)
-    rest, _ = scan_with(scanner, {})
-    opened, _ = scan_with(scanner, {"door_0": 1.0})
-    door = rest.part_names.index("door_0")
-    _, L1 = pair_labels(rest.points, rest.part_ids, rest.interior, opened.points, opened.part_ids, opened.interior, door)
-    net = InteractionNet.load(ModelFiles().interaction)
-    selection = SelectionConfig(T_a=net.T_a[0])
-    loop = SimpleNamespace(T_IS=scan_frame(rest.for_interaction.points), perception=SimpleNamespace(interactability=net.predict),
-                           loop=SimpleNamespace(selection=selection))
-    n_hot = Loop.hot_behind(loop, cloud_of(opened), L1, 0)
-    assert (n_hot >= selection.T_c) == behind, n_hot
 
 
 def test_a_twin_of_the_true_parts_re_simulates_onto_the_object_and_a_wrong_axis_does_not(object_dirs, scanner_of, tmp_path):
