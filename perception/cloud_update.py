@@ -105,7 +105,7 @@ def start_labels_the_motion_allows(c0: Cloud, labels0: np.ndarray, c1: Cloud, la
     """C0's labels with the points outside the outline of the drawer C1 shows opened (``_behind_outline``,
     seen along its axis) made static, and how many. A drawer slides along its axis, so its front's outline is
     the same in both states, and the opened front faces the camera that saw it at rest. The network stretched
-    storage seed 5's upper drawer 7 cm down over the door below it (200 static points of 880 labelled moving;
+    storage seed 5's lower drawer 7 cm down over the door below it (200 static points of 880 labelled moving;
     this takes 90 of them off it and no point of the drawer). A door's rest pose is left to the network: turned
     open, its outer face can face no camera (a dishwasher's faces the floor), so C1 need not show it."""
     moving = np.flatnonzero(labels0 == MOVING)
