@@ -108,10 +108,10 @@ def start_labels_the_motion_allows(c0: Cloud, labels0: np.ndarray, c1: Cloud, la
     storage seed 5's lower drawer 7 cm down over the door below it (200 static points of 880 labelled moving;
     this takes 90 of them off it and no point of the drawer). A door's rest pose is left to the network: turned
     open, its outer face can face no camera (a dishwasher's faces the floor), so C1 need not show it."""
-    moving = np.flatnonzero(labels0 == MOVING)
     p1 = c1.points[labels1 == MOVING]
     if joint_type != "prismatic" or len(p1) < 30:
         return labels0, 0
+    moving = np.flatnonzero(labels0 == MOVING)
     off = moving[~_behind_outline(c0.points[moving], p1, direction)]
     if 2 * len(off) > len(moving):  # C1 shows under half of the drawer (a view it missed): it tells about C1, not C0's labels
         return labels0, 0
