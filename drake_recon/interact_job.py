@@ -12,6 +12,7 @@ with that scan and the segmentation network instead, through ``execute`` below.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses as dc
 import json
 import sys
@@ -354,6 +355,18 @@ def _fitted_part(gt: GroundTruth, part: PartTruth, actions: list[dict], o: Outco
             "timing": {**o.timing, "total_s": time.perf_counter() - t0}}
 
 
+@contextlib.contextmanager
+def believed_open(exe: Executive, part: PartTruth, fit: FittedMotion):
+    """Within the block the planner models ``part`` as far open as the robot measured it (``fit``), for the work on a
+    part behind it; after it, closed again for the way back and the push, planned as every restore is: with the door
+    modelled open, IK found no pre-contact pose beside it."""
+    exe.believed_parts[part.name] = part.joint.lower + fit.range
+    try:
+        yield
+    finally:
+        exe.believed_parts.pop(part.name)
+
+
 def _oracle_parts(exe: Executive, world: World, gt: GroundTruth, c0: Scan, rng, say) -> list[dict]:
     """Every movable part in turn; a part behind another (a drawer behind a door) while the outer one
     stands open: open the outer part, let go, scan the opened state, open, fit and close the inner
@@ -366,20 +379,15 @@ def _oracle_parts(exe: Executive, world: World, gt: GroundTruth, c0: Scan, rng, 
         hook = None
         if inner:
             def hook(o: Outcome, inner=inner, outer=part) -> Scan | None:
-                # The planner models the outer part as far open as the robot measured it opened.
-                exe.believed_parts[outer.name] = outer.joint.lower + o.fit.range
-                try:
-                    scan = exe.rescan_object(c0, MovedPart(o.fit, np.asarray(o.entry["point"])), INNER_SCAN_POINTS)
-                except InputError as e:
-                    exe.believed_parts.pop(outer.name)
-                    results.extend(_unreached(gt, i, f"no scan with {outer.name} open: {e}") for i in inner)
-                    return None
-                for i in inner:
-                    results.append(_oracle_part(exe, world, gt, scan, i, rng, say))
-                # Back to the plain belief for the way back and the push (the way every restore is
-                # planned): with the door modelled open, IK found no pre-contact pose beside it.
-                exe.believed_parts.pop(outer.name)
-                return scan
+                with believed_open(exe, outer, o.fit):
+                    try:
+                        scan = exe.rescan_object(c0, MovedPart(o.fit, np.asarray(o.entry["point"])), INNER_SCAN_POINTS)
+                    except InputError as e:
+                        results.extend(_unreached(gt, i, f"no scan with {outer.name} open: {e}") for i in inner)
+                        return None
+                    for i in inner:
+                        results.append(_oracle_part(exe, world, gt, scan, i, rng, say))
+                    return scan
         results.append(_oracle_part(exe, world, gt, c0, k, rng, say, hook))
     return results
 

@@ -134,9 +134,12 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
     from drake_recon.report_page import write_report_page
 
     write_report_page(out, report)
+    left = report["parts_behind_left"]
     say(f"{report['n_parts_found']}/{report['n_parts_true']} parts, A_action {report['A_action']:.2f} ({report['n_actions']} actions), "
         f"E_recon CD {report['E_recon_cd']:.2f}, interior coverage {report['interior_coverage']:.2f}, twin CD "
-        f"{report['twin_cd']:.2f} -> {out / 'report.html'}")
+        f"{report['twin_cd']:.2f} -> {out / 'report.html'}"
+        + (f"; left closed behind another part: {', '.join(left)}" + ("" if oracle else " (the network loop holds no part open for another)")
+           if left else ""))
     return report
 
 
@@ -224,8 +227,10 @@ def _pictures(out: Path, truth: Truth, state: LoopState, body: PartModel) -> Non
 def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartModel, stop: str, loop: LoopConfig, oracle: bool,
             config: ReconstructConfig, twin_check: dict) -> dict:
     moving = [p for p in gt.parts if p.joint is not None]
-    n_true = sum(1 for p in moving if not p.behind)
     found = {p.true_part for p in state.parts if p.true_part is not None}
+    # The network loop holds no part open for another, so a part behind one is not its to find; the oracle opens it.
+    behind_left = [p.name for p in moving if p.behind and gt.parts.index(p) not in found]
+    n_true = sum(1 for p in moving if oracle or not p.behind)
     parts = []
     for p in state.parts:
         row = {"name": p.name, "true_part": gt.parts[p.true_part].name if p.true_part is not None else None,
@@ -256,6 +261,7 @@ def _report(source, out: Path, gt, truth: Truth, state: LoopState, body: PartMod
         "n_parts_true": n_true,
         "n_parts_found": len(found),
         "n_parts_spurious": sum(1 for p in state.parts if p.true_part is None),
+        "parts_behind_left": behind_left,
         "stop_reason": stop,
         "T_a": loop.selection.T_a,
         **{k: _mean([s[k] for s in segs]) for k in ("mIoU_start", "mIoU_end", "A_seg_start", "A_seg_end")},

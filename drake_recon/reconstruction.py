@@ -17,7 +17,8 @@ from scipy.spatial import cKDTree
 from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
 from drake_recon.evaluation import Truth
-from drake_recon.interact_job import MIN_OPENED, Action, LoopConfig, Outcome, _apply, _drop_near, _jsonable, execute, oracle_actions
+from drake_recon.interact_job import (INNER_SCAN_POINTS, MIN_OPENED, Action, LoopConfig, Outcome, _apply, _drop_near, _jsonable,
+                                      believed_open, execute, oracle_actions)
 from drake_recon.metrics import axis_errors, mean_iou, n_executed, segmentation_accuracy
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
 from perception.action_selection import best_candidate, hot_count, should_stop
@@ -29,7 +30,7 @@ from perception.interaction_net import InteractionNet
 from perception.meshing import DEFAULT_MESHER, as_plates, mesh_cloud
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan
-from perception.segmentation_data import END_CLASSES, MOVING, START_CLASSES, motion_vector, pair_labels
+from perception.segmentation_data import END_CLASSES, MOVING, START_CLASSES, STATIC, motion_vector, pair_labels
 from perception.segmentation_net import SegmentationNet
 from perception.systems import perception_diagram, point_cloud
 from planning.motion_fit import FittedMotion, MovedPart, disturbed, lifted
@@ -216,7 +217,8 @@ class Loop:
             if action is None:
                 self.say(f"loop ended: {why}")
                 return why
-            record = self.iterate(state, action, k)
+            behind = self.moving[why] if self.perception.oracle and self.gt.parts[self.moving[why]].behind else None
+            record = self.iterate(state, action, k, behind)
             if self.perception.oracle:
                 record["target"] = why  # the part the oracle chose, counted against its tries
             state.iterations.append(record)
@@ -230,12 +232,14 @@ class Loop:
         if self.perception.oracle:
             done = {p.true_part for p in state.parts}
             for name, j in self.moving.items():
-                if j in done or self.gt.parts[j].behind:
+                outer = self.gt.parts[j].behind
+                # A part behind another once the outer one is reconstructed: the action opens the outer part for it.
+                if j in done or (outer and self.moving[outer] not in done):
                     continue
                 tried = sum(1 for r in state.iterations if r.get("target") == name)
                 if tried >= 3:
                     continue
-                candidates = oracle_actions(self.c0, self.gt, j, self.rng)
+                candidates = oracle_actions(self.c0, self.gt, self.moving[outer] if outer else j, self.rng)
                 for p in state.failed:
                     candidates = _drop_near(candidates, Action(np.asarray(p), np.zeros(3), 0.0))
                 if candidates:
@@ -264,20 +268,22 @@ class Loop:
         np.savez_compressed(iter_dir / "interactability.npz", points=pts, I=I, directions=D)
         return action, f"I = {action.score:.2f}, {n_hot} hot points"
 
-    def iterate(self, state: LoopState, action: Action, k: int) -> dict:
-        """One action: pull, fit, scan the opened state, segment, reconstruct the part, restore, update."""
+    def iterate(self, state: LoopState, action: Action, k: int, behind: int | None = None) -> dict:
+        """One action: pull, fit, scan the opened state, segment, reconstruct the part, restore, update. ORACLE,
+        ``behind``: the part behind another (a drawer behind a door) that ``action`` opens the outer part for
+        (``open_behind``)."""
         exe, world = self.exe, self.world
         iter_dir = self.out / f"iter_{k}"
         iter_dir.mkdir(exist_ok=True)
         q_before = world.joint_positions(exe.context)
         scans: list[Scan] = []
 
-        def scan_opened(o: Outcome) -> Scan | None:
-            look_in = exe.scanner.config.look_in and lifted(o.fit, action.point)
+        def scan_opened(o: Outcome, reference: Scan, start: np.ndarray) -> Scan | None:
+            look_in = exe.scanner.config.look_in and lifted(o.fit, start)
             self.say(f"iter {k} | scan | C1 of the opened state" + (", and a view down into the opening the part lifted from"
                                                                     if look_in else ""))
             try:
-                scans.append(exe.rescan_object(self.c0, MovedPart(o.fit, action.point), look_in=look_in))
+                scans.append(exe.rescan_object(reference, MovedPart(o.fit, start), look_in=look_in))
             except InputError as e:  # no way to a viewpoint: this action gives no part, the run goes on
                 o.entry["scan"] = f"no scan of the opened state: {e}"
                 self.say(f"iter {k} | {o.entry['scan']}")
@@ -289,12 +295,17 @@ class Loop:
 
         t0 = time.perf_counter()
         self.say(f"iter {k} | manipulation | action at I = {action.score:.2f}")
-        o = execute(exe, world, action, self.c0, self.say, f"iter {k}", while_open=scan_opened)
+        if behind is None:
+            o = execute(exe, world, action, self.c0, self.say, f"iter {k}", while_open=lambda o: scan_opened(o, self.c0, action.point))
+            record = {"iteration": k, "action": o.entry, "timing": o.timing}
+        else:
+            outer, o = self.open_behind(action, behind, k, scan_opened)
+            record = {"iteration": k, "action": o.entry, "timing": o.timing, "opened_for": outer.entry}
         self.clock("manipulation", t0)
-        record = {"iteration": k, "action": o.entry, "timing": o.timing}
         # Evaluation only: which part the pull opened, from the simulator's joints.
         q_open = o.q_open or q_before
-        share = {n: (q_open[n] - q_before[n]) / (self.gt.parts[j].joint.upper - self.gt.parts[j].joint.lower) for n, j in self.moving.items()}
+        share = {n: (q_open[n] - q_before[n]) / (self.gt.parts[j].joint.upper - self.gt.parts[j].joint.lower) for n, j in self.moving.items()
+                 if behind is None or j == behind}
         opened = max(share, key=share.get) if share else None
         record["opened_part"] = opened if opened and share[opened] >= MIN_OPENED else None
         record["opened_fraction"] = share.get(opened, 0.0) if opened else 0.0
@@ -307,15 +318,20 @@ class Loop:
         self.truth.add_scan(c1)
         c1.save(iter_dir)
         record["registration_error_mm"] = c1.view_errors_mm.tolist()  # evaluation: each view of C1 against the truth
+        S = state.static
+        if MovedPart(o.fit, np.asarray(o.entry["point"])).at_rest_in(S.points, C1.points):
+            # A lid whose stop lies short of vertical fell shut when the cup let go: C1 shows no opened state to segment.
+            return self.no_part(state, o, record, "C1 shows it back at rest: it fell shut when the cup let go", k)
 
         # Segmentation (loop step 7): every point of the static cloud and of C1, with M (the network votes over draws of 4,096).
         t0 = time.perf_counter()
         self.say(f"iter {k} | segmentation")
         M = self.motion_n(o.fit)
-        S = state.static
         ids0, int0 = self.truth.labels(S.points)
         part = self.moving[opened] if record["opened_part"] else -1
         t0_labels, t1_labels = pair_labels(S.points, ids0, int0, c1.points, c1.part_ids, c1.interior, part)
+        if behind is not None:  # the outer part, held open and reconstructed already, is no interior this opening revealed
+            t1_labels[c1.part_ids == self.moving[self.gt.parts[behind].behind]] = STATIC
         L0, L1 = self.perception.segment(self.to_norm(S.points), S.normals, self.to_norm(c1.points), c1.normals, M,
                                          start_labels=t0_labels, end_labels=t1_labels)
         fit = dc.replace(o.fit, range=opened_amount(S, L0, C1, L1, o.fit.type, o.fit.origin, o.fit.direction, o.fit.range))
@@ -337,15 +353,8 @@ class Loop:
         self.clock("segmentation", t0)
         n_moving = int(np.count_nonzero(L0 == MOVING))
         if n_moving < MIN_MOVING_POINTS:
-            # The cup moved along a fitted path, yet C1 shows nothing moved: the part swung back when
-            # let go (a bottom-hinged door below its balance angle does). Pulling it again would end the
-            # same way, so the region it swept leaves the map's input, as a reconstructed part does.
-            state.failed.append(action.point.tolist())
-            state.exterior = state.exterior.subset(~disturbed(o.fit, action.point, state.exterior.points))
-            record["result"] = (f"no part: the segmentation found {n_moving} moving points in C0 (at least {MIN_MOVING_POINTS}); "
-                                "the part moved but did not stay open, and the region it swept is left out of the map")
-            self.say(f"iter {k} | {record['result']}")
-            return record
+            return self.no_part(state, o, record, f"the segmentation found {n_moving} moving points in C0 (at least "
+                                f"{MIN_MOVING_POINTS}): the part moved but did not stay open", k)
 
         # The part (loop step 8): P0 plus P1 moved back, completed with M, meshed.
         t0 = time.perf_counter()
@@ -397,6 +406,48 @@ class Loop:
                    "n_moving_start": n_moving, "static_points": len(state.static)}
         self.say(f"iter {k} | {name} reconstructed; the static cloud now holds {len(state.static)} points")
         return record
+
+    def no_part(self, state: LoopState, o: Outcome, record: dict, why: str, k: int) -> dict:
+        """An action whose part moved along a fitted path but gave no opened state: it swung back or fell shut when let
+        go (a bottom-hinged door below its balance angle, a lid short of vertical). Pulling it again would end the same
+        way, so the region it swept leaves the map's input, as a reconstructed part's does."""
+        point = np.asarray(o.entry["point"])
+        state.failed.append(point.tolist())
+        state.exterior = state.exterior.subset(~disturbed(o.fit, point, state.exterior.points))
+        record["result"] = f"no part: {why}; the region it swept is left out of the map"
+        self.say(f"iter {k} | {record['result']}")
+        return record
+
+    def open_behind(self, action: Action, inner: int, k: int, scan_opened) -> tuple[Outcome, Outcome]:
+        """ORACLE: the outer part pulled open by ``action`` and let go; a scan with it open (INNER_SCAN_POINTS: a drawer deep
+        in its compartment shows few sealable points at 8,192); from that scan the oracle's pull on the ``inner`` part,
+        whose opened state ``scan_opened`` scans, registered to the scan with the outer part open; the inner part pushed
+        back, then the outer one. The planner models the outer part as far open as the robot measured it. The outcomes
+        of the outer part's pull and of the inner part's (a failed one where it got no pull)."""
+        exe, part = self.exe, self.gt.parts[inner]
+        outer = self.gt.part(part.behind)
+        label = f"iter {k} | {part.name} behind {outer.name}"
+        inner_o = Outcome({"result": f"{outer.name} was not opened for it"})
+
+        def hold_open(o: Outcome) -> Scan | None:
+            nonlocal inner_o
+            with believed_open(exe, outer, o.fit):
+                self.say(f"{label} | scan with {outer.name} open")
+                try:
+                    c0_open = exe.rescan_object(self.c0, MovedPart(o.fit, action.point), INNER_SCAN_POINTS)
+                except InputError as e:
+                    inner_o = Outcome({"result": f"no scan with {outer.name} open: {e}"})
+                    return None
+                candidates = oracle_actions(c0_open, self.gt, inner, self.rng)
+                if not candidates:
+                    inner_o = Outcome({"result": f"no candidate action on {part.name} in the scan with {outer.name} open"})
+                    return c0_open
+                a = candidates[0]
+                inner_o = execute(exe, self.world, a, c0_open, self.say, label, while_open=lambda oi: scan_opened(oi, c0_open, a.point))
+                return c0_open
+
+        outer_o = execute(exe, self.world, action, self.c0, self.say, f"iter {k} | {outer.name}", while_open=hold_open)
+        return outer_o, inner_o
 
     def static_body(self, state: LoopState) -> PartModel:
         static = state.static

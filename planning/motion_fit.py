@@ -11,6 +11,7 @@ import dataclasses as dc
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from drake_recon.config import PAPER
@@ -21,6 +22,12 @@ CIRCLE_GAIN = 0.25  # the circle's residual must be below this share of the line
 LIFTED_COS = 0.5  # a part lifted when the contact's travel stood within 60 degrees of straight up
 PART_SLAB = 0.07  # m; a door at rest lies within its thickness behind, and its handle in front of, the plane
 # through its axis and the contact (fridge doors 5 cm thick, handles up to 6.5 cm out)
+# A door or lid stands at rest again in a scan of its opened state (``MovedPart.at_rest_in``) where that scan holds a point
+# within AT_REST_TOLERANCE (m) of AT_REST_SHARE of the points on it at rest. A lid whose stop lies short of vertical falls
+# shut when the cup lets go (trash cans 10 and 15, stops at 84 and 73 degrees: 1.00 of its points); a part standing open
+# leaves its rest place empty but for the frame around it (the 24 opened doors and lids of bench_full66, bench_full67 and
+# twelve more test objects: 0.02 to 0.49).
+AT_REST_TOLERANCE, AT_REST_SHARE = 0.015, 0.8
 
 
 @dc.dataclass
@@ -129,8 +136,8 @@ class MovedPart:
         return disturbed(self.fit, self.start, points)
 
     def carried(self, points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """Of a scan at rest, the points on a door or lid (within PART_SLAB of the plane through its axis and the
-        contact), turned by M over its range to where the part now stands, with their normals. An opened door's
+        """Of a scan at rest, the points on a door or lid (``on_part``), turned by M over its range to where the part
+        now stands, with their normals. An opened door's
         free edge faces the camera that faced its front: the one surface of an opened fridge that pins the
         scan's depth, which its side walls leave free. None of a drawer: its front C0 saw stays in the scan's
         counterpart (``disturbed`` marks only what stands in front of the contact) and pins the pull's direction.
@@ -138,13 +145,30 @@ class MovedPart:
         p = np.asarray(points, float)
         if self.fit.type == "prismatic":
             return None
-        a = self.fit.direction / np.linalg.norm(self.fit.direction)
-        across = np.cross(a, self.start - self.fit.origin)
-        on_part = self.marks(p) & (np.abs((p - self.fit.origin) @ across) < PART_SLAB * np.linalg.norm(across))
+        on_part = self.on_part(p)
         if not on_part.any():
             return None
-        R = Rotation.from_rotvec(self.fit.range * a)
+        R = Rotation.from_rotvec(self.fit.range * self.fit.direction / np.linalg.norm(self.fit.direction))
         return R.apply(p[on_part] - self.fit.origin) + self.fit.origin, R.apply(np.asarray(normals, float)[on_part])
+
+    def on_part(self, points: np.ndarray) -> np.ndarray:
+        """Of a scan at rest, the points on a door or lid: marked, and within PART_SLAB of the plane through its axis
+        and the contact."""
+        p = np.asarray(points, float)
+        across = np.cross(self.fit.direction / np.linalg.norm(self.fit.direction), self.start - self.fit.origin)
+        return self.marks(p) & (np.abs((p - self.fit.origin) @ across) < PART_SLAB * np.linalg.norm(across))
+
+    def at_rest_in(self, rest: np.ndarray, opened: np.ndarray) -> bool:
+        """Whether a door or lid stands at rest again in ``opened``, a scan taken after the cup let go of it: that scan
+        holds a point near AT_REST_SHARE of the points of ``rest`` on it (``on_part``). Never a drawer: one stays
+        where it is pulled."""
+        if self.fit.type == "prismatic":
+            return False
+        on = np.asarray(rest, float)[self.on_part(rest)]
+        if not len(on):
+            return False
+        d = cKDTree(np.asarray(opened, float)).query(on, distance_upper_bound=AT_REST_TOLERANCE)[0]
+        return bool(np.mean(d < AT_REST_TOLERANCE) >= AT_REST_SHARE)
 
 
 def lifted(fit: FittedMotion, start: np.ndarray) -> bool:

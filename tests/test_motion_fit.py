@@ -92,6 +92,26 @@ def test_the_door_c0_saw_is_carried_to_where_it_opened_and_its_neighbours_stay()
     assert moved.carried(np.stack([side_wall]), normals[2:]) is None  # nothing on the door
 
 
+def test_a_lid_that_fell_shut_when_let_go_is_found_at_rest_in_the_opened_scan():
+    from planning.motion_fit import MovedPart
+
+    # A 0.4 m lid hinged on y at the origin, lying along +x at rest; the cup opened it 70 degrees.
+    fit = FittedMotion("revolute", np.zeros(3), np.array([0.0, -1.0, 0.0]), np.deg2rad(70.0), 0.0, 0.35)
+    moved = MovedPart(fit, np.array([0.35, 0.0, 0.0]))
+    rng = np.random.default_rng(0)
+    lid = np.column_stack([rng.uniform(0.0, 0.4, 1500), rng.uniform(-0.2, 0.2, 1500), np.zeros(1500)])
+    rim = np.column_stack([np.full(300, 0.41), rng.uniform(-0.2, 0.2, 300), np.full(300, -0.01)])  # the bin's front rim
+    inside = np.column_stack([rng.uniform(0.02, 0.38, 1500), rng.uniform(-0.18, 0.18, 1500), np.full(1500, -0.5)])  # its floor
+    c, s_ = np.cos(fit.range), np.sin(fit.range)
+    opened = lid @ np.array([[c, 0, s_], [0, 1, 0], [-s_, 0, c]])  # turned up about -y
+    assert opened[:, 2].max() > 0.3  # the lid stands up
+    rest = np.concatenate([lid, rim])
+    assert moved.at_rest_in(rest, np.concatenate([lid + rng.normal(0, 0.002, lid.shape), rim, inside]))  # fell shut
+    assert not moved.at_rest_in(rest, np.concatenate([opened, rim, inside]))  # stands open: its rest place is empty
+    drawer = MovedPart(FittedMotion("prismatic", np.zeros(3), np.array([1.0, 0.0, 0.0]), 0.3, 0.0, np.inf), np.zeros(3))
+    assert not drawer.at_rest_in(rest, rest)
+
+
 def test_the_opening_path_continues_the_fitted_arc_and_line_chunk_by_chunk():
     config = OpeningConfig(chunk_deg=30.0, step_deg=3.0, door_cap_deg=120.0, chunk_m=0.12, step_m=0.015, drawer_max_m=0.3)
     door = FittedMotion("revolute", np.array([0.0, 0.0, 0.5]), np.array([0, 0, 1.0]), 0.6, 0.0, 0.6)

@@ -191,3 +191,20 @@ def test_an_object_without_a_movable_part_reconstructs_its_body(tmp_path):
     assert report["stop_reason"].startswith("action limit") or (tmp_path / "run" / "final_map.png").stat().st_size > 10000
     assert [j.get("name") for j in ET.parse(tmp_path / "run" / "twin" / "twin.sdf").getroot().iter("joint")] == ["body_weld"]
     shutil.rmtree(tmp_path / "run")
+
+
+@pytest.mark.slow  # minutes on 2 cores; .ci/run runs it
+def test_the_oracle_opens_a_door_again_for_the_drawer_behind_it_and_closes_both(tmp_path):
+    report = reconstruct(ObjectSource(category="storage", seed=0, variant="nested"), tmp_path / "run", oracle=True,
+                         config=ReconstructConfig(replay=False), quiet=True)
+    assert report["n_parts_true"] == report["n_parts_found"] == 2 and report["parts_behind_left"] == []
+    door, drawer = report["iterations"]
+    assert door["opened_part"] == "door_0" and "opened_for" not in door
+    # The drawer's pull came from the scan with the door open, the door pulled open for it first and both pushed back.
+    assert drawer["opened_part"] == "inner_drawer_0" and drawer["result"] == "reconstructed" and drawer["opened_fraction"] > 0.5
+    assert drawer["opened_for"]["attached_to"] == "door_0" and drawer["action"]["attached_to"] == "inner_drawer_0"
+    assert all(abs(q) < 0.02 for q in drawer["object_q"].values())
+    # The drawer, seen only through the opened door, is meshed near its truth, and its opening revealed the compartment.
+    inner = next(p for p in report["parts"] if p["true_part"] == "inner_drawer_0")
+    assert inner["E_recon_cd"] < 3 * inner["cd_floor"]
+    assert report["interior_coverage"] > 0.9
