@@ -25,8 +25,8 @@ PART_SLAB = 0.07  # m; a door at rest lies within its thickness behind, and its 
 # A door or lid stands at rest again in a scan of its opened state (``MovedPart.at_rest_in``) where that scan holds a point
 # within AT_REST_TOLERANCE (m) of AT_REST_SHARE of the points on it at rest. A lid whose stop lies short of vertical falls
 # shut when the cup lets go (trash cans 10 and 15, stops at 84 and 73 degrees: 1.00 of its points); a part standing open
-# leaves its rest place empty but for the frame around it (the 24 opened doors and lids of bench_full66, bench_full67 and
-# twelve more test objects: 0.02 to 0.49).
+# leaves its rest place empty but for the frame around it (every opened door and lid of bench_full67 and bench_full68,
+# networks and oracle: 0.03 to 0.39; ten more test objects': 0.02 to 0.49).
 AT_REST_TOLERANCE, AT_REST_SHARE = 0.015, 0.8
 
 
