@@ -137,11 +137,10 @@ class MovedPart:
 
     def carried(self, points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Of a scan at rest, the points on a door or lid (``on_part``), turned by M over its range to where the part
-        now stands, with their normals. An opened door's
-        free edge faces the camera that faced its front: the one surface of an opened fridge that pins the
-        scan's depth, which its side walls leave free. None of a drawer: its front C0 saw stays in the scan's
-        counterpart (``disturbed`` marks only what stands in front of the contact) and pins the pull's direction.
-        None too where no point lies on the part."""
+        now stands, with their normals. An opened door's free edge faces the camera that faced its front: the one
+        surface of an opened fridge that pins the scan's depth, which its side walls leave free. None of a drawer: its
+        front C0 saw stays in the scan's counterpart (``disturbed`` marks only what stands in front of the contact)
+        and pins the pull's direction. None too where no point lies on the part."""
         p = np.asarray(points, float)
         if self.fit.type == "prismatic":
             return None
