@@ -52,6 +52,8 @@ def write_report_page(out: Path, report: dict) -> Path:
                 if (out / "final_map.png").is_file() else "")
     n_skipped = report["n_skipped_unreachable"]
     skipped = f", {n_skipped} more skipped (no base pose reaches them)" if n_skipped else ""
+    if report["parts_behind_left"]:
+        skipped += f"; left closed behind another part: {html.escape(', '.join(report['parts_behind_left']))}"
     page = f"""<!DOCTYPE html><html><head><meta charset="utf-8"><title>drake-recon: {html.escape(report['object'])}</title>
 <style>body{{font-family:sans-serif;max-width:1400px;margin:auto}} table{{border-collapse:collapse}}
 td,th{{border:1px solid #ccc;padding:4px;vertical-align:top}}</style></head><body>
