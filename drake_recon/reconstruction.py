@@ -427,7 +427,7 @@ class Loop:
         exe, part = self.exe, self.gt.parts[inner]
         outer = self.gt.part(part.behind)
         label = f"iter {k} | {part.name} behind {outer.name}"
-        inner_o = Outcome({"result": f"{outer.name} was not opened for it"})
+        inner_o = None
 
         def hold_open(o: Outcome) -> Scan | None:
             nonlocal inner_o
@@ -436,17 +436,20 @@ class Loop:
                 try:
                     c0_open = exe.rescan_object(self.c0, MovedPart(o.fit, action.point), INNER_SCAN_POINTS)
                 except InputError as e:
-                    inner_o = Outcome({"result": f"no scan with {outer.name} open: {e}"})
+                    inner_o = Outcome({"result": f"no scan with {outer.name} open: {e}", "executed": True})
                     return None
                 candidates = oracle_actions(c0_open, self.gt, inner, self.rng)
                 if not candidates:
-                    inner_o = Outcome({"result": f"no candidate action on {part.name} in the scan with {outer.name} open"})
+                    inner_o = Outcome({"result": f"no candidate action on {part.name} in the scan with {outer.name} open", "executed": True})
                     return c0_open
                 a = candidates[0]
                 inner_o = execute(exe, self.world, a, c0_open, self.say, label, while_open=lambda oi: scan_opened(oi, c0_open, a.point))
                 return c0_open
 
         outer_o = execute(exe, self.world, action, self.c0, self.say, f"iter {k} | {outer.name}", while_open=hold_open)
+        if inner_o is None:  # the outer part did not open: the action counts as the outer pull did (A_action)
+            inner_o = Outcome({"result": f"{outer.name} was not opened for it: {outer_o.entry.get('result', '')}",
+                               "executed": outer_o.entry.get("executed", False)})
         return outer_o, inner_o
 
     def static_body(self, state: LoopState) -> PartModel:
