@@ -51,7 +51,7 @@ def test_a_trash_can_lid_is_reached_round_the_object_and_lifted(tmp_path):
     assert part["success"] and part["restored"] and part["type_correct"]
     assert part["opened_fraction_first_pull"] > 0.1
     # Held 1.5 cm short of the opening's first chunk at the arm's limits, the lid stopped at 51 degrees and fell
-    # shut when the loop let go; planned on, it reaches its 97 degree limit, past vertical, where it stays open.
+    # shut when the loop let go; planned on, it reaches its 100 degree stop, past vertical, where it stays open.
     assert part["opened"] > np.pi / 2 and part["opened_fraction"] > 0.95
 
 

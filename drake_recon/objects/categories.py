@@ -15,6 +15,10 @@ from drake_recon.objects.model import ArticulatedObject, Box, Cylinder, Joint, P
 CATEGORIES = ("storage", "table", "refrigerator", "microwave", "dishwasher", "oven", "trashcan")
 VARIANTS = ("default", "sliding", "nested")
 INNER_DRAWER_HEIGHT = 0.6  # m; the nested variant's drawer stands on the shelf level nearest this
+# rad: a trash can lid's stop, past vertical, so that a lid opened to it stays open for the scan, as on a real bin: Drake's
+# SDF parser models no joint friction that could hold one short of vertical. With stops of 69-97 degrees (before stop
+# 54) 83 of the first 100 lids fell shut when the cup let go (trash cans 10 and 15 in the loop: no opened state to scan).
+LID_STOP = (1.62, 1.75)
 TEST_EVERY = 5  # seed % 5 == 0 is a held-out test seed (20 %, as the paper's 8:2 split)
 
 
@@ -275,7 +279,7 @@ def _trashcan(rng, variant):
     style = str(rng.choice(["bar", "lip", "knob"]))
     handle = b.handle(style, D / 2 + 0.015, (0.0, z + th / 2), vertical=False, length=min(0.15, 0.5 * W)) if style != "bar" else \
         [Box(center=(D / 2 - 0.06, 0.0, z + th + 0.012), size=(0.025, min(0.15, 0.5 * W), 0.024))]
-    joint = Joint("revolute", origin=(-D / 2, 0.0, z), axis=(0.0, -1.0, 0.0), lower=0.0, upper=float(rng.uniform(1.2, 1.7)),
+    joint = Joint("revolute", origin=(-D / 2, 0.0, z), axis=(0.0, -1.0, 0.0), lower=0.0, upper=float(rng.uniform(*LID_STOP)),
                   damping=float(rng.uniform(0.05, 0.3)), friction=float(rng.uniform(0.02, 0.1)))
     return [_body(shell, liner), Part("lid_0", "lid", {"panel": lid, "handle": handle}, b.PART_COLORS[3], joint)]
 
