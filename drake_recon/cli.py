@@ -113,7 +113,7 @@ def cmd_data(args) -> None:
     elif args.kind == "segmentation":
         from perception.segmentation_data import SegmentationDataConfig, build_dataset
 
-        config = SegmentationDataConfig(split=args.split, workers=args.workers, **_given(args, "per_category"))
+        config = SegmentationDataConfig(split=args.split, workers=args.workers, **_given(args, "per_category", "near_stop_share"))
     else:
         from perception.completion_data import CompletionDataConfig, build_dataset
 
@@ -247,6 +247,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--per-category", type=int, help="objects per category (default 40 for interaction, 80 for segmentation and completion)")
     p.add_argument("--masked-states", type=int, default=2, help="interaction: states per object with reconstructed parts masked out")
     p.add_argument("--where2act-pulls", type=int, default=0, help="interaction: per state, pulls executed in Drake for the baseline labels")
+    p.add_argument("--near-stop-share", type=float,
+                   help="segmentation: share of opened states drawn near the joint's stop, where the loop leaves them (default 0)")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--out", help="default data/KIND")
     p.set_defaults(func=cmd_data)

@@ -45,6 +45,10 @@ class SegmentationDataConfig:
     per_category: int = 80  # the shipped weights' data (models/segmentation.md)
     open_min: float = 0.25  # share of the joint range; the robot's single pull opens 0.6 on average (bench robot)
     open_max: float = 1.0
+    # Share of opened states drawn from [near_stop, 1] of the range instead: the loop's informed opening leaves 14 of
+    # bench_full67's 18 opened states at their stop and its bottom-hinged doors at 0.75-0.92.
+    near_stop_share: float = 0.0
+    near_stop: float = 0.75
     workers: int = 2
 
 
@@ -82,7 +86,8 @@ def object_pairs(category: str, seed: int, config: SegmentationDataConfig) -> di
         opened = []
         for k in moving:
             j = gt.parts[k].joint
-            share = rng.uniform(config.open_min, config.open_max)
+            near = config.near_stop_share > 0 and rng.uniform() < config.near_stop_share  # no draw at 0: the benches keep their pairs
+            share = rng.uniform(config.near_stop if near else config.open_min, config.open_max)
             context = world.diagram.CreateDefaultContext()
             world.set_open_fractions(context, {gt.parts[k].name: share})
             scans.append(scanner.scan(context, rng))

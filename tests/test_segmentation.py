@@ -11,6 +11,7 @@ from drake_recon.cli import main
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
+from drake_recon.objects.categories import generate
 from perception.cloud_update import (PANEL_THICKNESS, Cloud, dominant_plane, door_fittings, labels_the_motion_allows, masked_exterior,
                                      merge, opened_amount, panel_angle, part_cloud, start_labels_the_motion_allows, undo_motion,
                                      update_static)
@@ -58,6 +59,19 @@ def test_motion_noise_matches_its_configuration(pairs_data):
     true_dir /= np.linalg.norm(true_dir)
     angles = [np.degrees(np.arccos(np.clip(make_pair(pairs_data, 1, rng).motion[4:] @ true_dir, -1, 1))) for _ in range(40)]
     assert 0.5 < np.mean(angles) < 4.0  # the default 2-degree sigma
+
+
+def test_opened_states_near_the_stop_take_the_share_asked_for(pairs_data):
+    default = _shares(pairs_data)
+    near = _shares(object_pairs("storage", 3, SegmentationDataConfig(near_stop_share=1.0)))
+    assert min(default) < 0.75  # the default draw reaches below the last quarter of the range...
+    assert min(near) >= 0.75  # ...and a share of 1 keeps every opened state in it
+
+
+def _shares(d) -> list[float]:
+    """Each opened state's share of its joint's range."""
+    parts = generate("storage", 3).parts
+    return [d["opened"][j] / (parts[k].joint.upper - parts[k].joint.lower) for j, k in enumerate(d["part"])]
 
 
 def test_metrics_on_hand_made_labels():
