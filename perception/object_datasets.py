@@ -1,13 +1,16 @@
 """Datasets of generated objects, one ``.npz`` per object: built in worker processes, resumable.
 
 Each file is written atomically (a ``.part.npz`` renamed into place), so a killed build
-resumes at the first missing object. The interaction, segmentation and completion data
+resumes at the first missing object; ``settings.json`` holds the settings that shape each
+object's arrays, so that a model card can name them and a resume cannot mix two. The interaction, segmentation and completion data
 all go through here; each supplies ``make(category, seed, config) -> arrays``.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses as dc
+import json
 import multiprocessing
 import sys
 import tempfile
@@ -55,6 +58,11 @@ def build_per_object(out: Path, make: Callable, config, split: str, per_category
 
     ``make`` must be a module-level function (the workers are spawned and unpickle it)."""
     out.mkdir(parents=True, exist_ok=True)
+    settings = {k: v for k, v in dc.asdict(config).items() if k not in ("workers", "per_category")}
+    stored = data_settings(out)
+    if stored is not None and stored != settings:
+        raise InputError(f"{out} was built with {stored}, not {settings}: give another --out")
+    (out / "settings.json").write_text(json.dumps(settings, indent=1))
     jobs = [(make, c, s, str(out), config) for c in CATEGORIES for s in seeds_of(split, per_category)]
     todo = [j for j in jobs if not (out / f"{j[1]}_{j[2]}.npz").is_file()]
     if len(todo) < len(jobs):
@@ -64,6 +72,12 @@ def build_per_object(out: Path, make: Callable, config, split: str, per_category
             for _ in tqdm(pool.imap_unordered(_build_one, todo), total=len(todo), desc=desc, unit="object", file=sys.stderr):
                 pass
     return [out / f"{c}_{s}.npz" for _, c, s, *_ in jobs]
+
+
+def data_settings(data: Path) -> dict | None:
+    """The settings a dataset was built with (None for one built before they were kept)."""
+    path = Path(data) / "settings.json"
+    return json.loads(path.read_text()) if path.is_file() else None
 
 
 def split_files(data: Path, val_share: float, kind: str) -> tuple[list[Path], list[Path]]:

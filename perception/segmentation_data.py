@@ -30,7 +30,7 @@ from scipy.spatial import cKDTree
 from drake_recon.config import PAPER
 from drake_recon.objects.categories import CATEGORIES
 from perception.interaction_data import scan_frame
-from perception.object_datasets import build_per_object, generated
+from perception.object_datasets import build_per_object, data_settings, generated
 from perception.sampling import farthest_point_indices
 
 STATIC, MOVING, REVEALED = 0, 1, 2
@@ -177,3 +177,10 @@ def pair_labels(pts0, ids0, int0, pts1, ids1, int1, part: int) -> tuple[np.ndarr
 
 def _to_frame(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     return (p @ T[:3, :3].T + T[:3, 3]).astype(np.float32)
+
+
+def built_with(data: Path) -> str:
+    """The options a dataset was built with beyond the defaults, as the data command takes them (for a model card)."""
+    defaults = dc.asdict(SegmentationDataConfig())
+    given = {k: v for k, v in (data_settings(data) or {}).items() if k in defaults and v != defaults[k]}
+    return "".join(f" --{k.replace('_', '-')} {v:g}" if isinstance(v, float) else f" --{k.replace('_', '-')} {v}" for k, v in given.items())

@@ -33,7 +33,7 @@ from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
 from perception.object_datasets import object_of, split_files
-from perception.segmentation_data import END_CLASSES, START_CLASSES, MotionNoise, ScanPair, make_pair
+from perception.segmentation_data import END_CLASSES, START_CLASSES, MotionNoise, ScanPair, built_with, make_pair
 from perception.segmentation_net import SegmentationNet, SegmentationNetConfig
 from perception.weights import earlier_log, lineage, model_card, publish, shown
 
@@ -224,7 +224,7 @@ def train(config: SegTrainConfig, quiet: bool = False) -> dict:
         "project's generated objects.",
         {"data": f"{len(items)} pairs of {len(train_files)} training objects (C0 at rest or updated after another part), "
                  f"{len(val)} pairs of {len(val_files)} held-out training-split objects for validation; "
-                 "`drake-recon data segmentation`",
+                 f"`drake-recon data segmentation`{built_with(Path(config.data))}",
          "motion": "ground-truth joints placed as the robot's fit places them, with 5x the fit's error "
                    f"({MotionNoise().direction_deg} deg, {MotionNoise().position} units)",
          "command": f"drake-recon train segmentation --variant {config.variant} --data {config.data} "

@@ -15,7 +15,8 @@ from drake_recon.objects.categories import generate
 from perception.cloud_update import (PANEL_THICKNESS, Cloud, dominant_plane, door_fittings, labels_the_motion_allows, masked_exterior,
                                      merge, opened_amount, panel_angle, part_cloud, start_labels_the_motion_allows, undo_motion,
                                      update_static)
-from perception.segmentation_data import MOVING, REVEALED, STATIC, SegmentationDataConfig, make_pair, object_pairs
+from perception.segmentation_data import (MOVING, REVEALED, STATIC, SegmentationDataConfig, build_dataset, built_with, make_pair,
+                                         object_pairs)
 from perception.segmentation_net import VARIANTS, VOTE_DRAWS, SegmentationNet, SegmentationNetConfig, vote
 from perception.systems import SegmentationSystem, point_cloud
 from perception.train_segmentation import MODEL_FILES, SegTrainConfig, lovasz_softmax, train
@@ -66,6 +67,13 @@ def test_opened_states_near_the_stop_take_the_share_asked_for(pairs_data):
     near = _shares(object_pairs("storage", 3, SegmentationDataConfig(near_stop_share=1.0)))
     assert min(default) < 0.75  # the default draw reaches below the last quarter of the range...
     assert min(near) >= 0.75  # ...and a share of 1 keeps every opened state in it
+
+
+def test_a_dataset_keeps_its_settings_and_refuses_to_mix_two(tmp_path):
+    build_dataset(tmp_path, SegmentationDataConfig(per_category=0, near_stop_share=0.5))
+    assert built_with(tmp_path) == " --near-stop-share 0.5"  # what the model card names
+    with pytest.raises(InputError, match="was built with"):
+        build_dataset(tmp_path, SegmentationDataConfig(per_category=0))
 
 
 def _shares(d) -> list[float]:
