@@ -224,7 +224,7 @@ def train(config: SegTrainConfig, quiet: bool = False) -> dict:
         "project's generated objects.",
         {"data": f"{len(items)} pairs of {len(train_files)} training objects (C0 at rest or updated after another part), "
                  f"{len(val)} pairs of {len(val_files)} held-out training-split objects for validation; "
-                 f"`drake-recon data segmentation`{built_with(Path(config.data))}",
+                 f"`drake-recon data segmentation{built_with(Path(config.data))}`",
          "motion": "ground-truth joints placed as the robot's fit places them, with 5x the fit's error "
                    f"({MotionNoise().direction_deg} deg, {MotionNoise().position} units)",
          "command": f"drake-recon train segmentation --variant {config.variant} --data {config.data} "
