@@ -2,8 +2,9 @@
 
 Each file is written atomically (a ``.part.npz`` renamed into place), so a killed build
 resumes at the first missing object; ``settings.json`` holds the settings that shape each
-object's arrays, so that a model card can name them and a resume cannot mix two. The interaction, segmentation and completion data
-all go through here; each supplies ``make(category, seed, config) -> arrays``.
+object's arrays, so that a model card can name them and a resume cannot mix two. The
+interaction, segmentation and completion data all go through here; each supplies
+``make(category, seed, config) -> arrays``.
 """
 
 from __future__ import annotations
@@ -58,7 +59,8 @@ def build_per_object(out: Path, make: Callable, config, split: str, per_category
 
     ``make`` must be a module-level function (the workers are spawned and unpickle it)."""
     out.mkdir(parents=True, exist_ok=True)
-    settings = {k: v for k, v in dc.asdict(config).items() if k not in ("workers", "per_category")}
+    # Through JSON, so that tuples compare with the lists read back.
+    settings = json.loads(json.dumps({k: v for k, v in dc.asdict(config).items() if k not in ("workers", "per_category")}))
     stored = data_settings(out)
     if stored is not None and stored != settings:
         raise InputError(f"{out} was built with {stored}, not {settings}: give another --out")

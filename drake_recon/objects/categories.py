@@ -17,7 +17,7 @@ VARIANTS = ("default", "sliding", "nested")
 INNER_DRAWER_HEIGHT = 0.6  # m; the nested variant's drawer stands on the shelf level nearest this
 # rad: a trash can lid's stop, past vertical, so that a lid opened to it stays open for the scan, as on a real bin: Drake's
 # SDF parser models no joint friction that could hold one short of vertical. With stops of 69-97 degrees (before stop
-# 54) 83 of the first 100 lids fell shut when the cup let go (trash cans 10 and 15 in the loop: no opened state to scan).
+# 55) 83 of the first 100 lids fell shut when the cup let go (trash cans 10 and 15 in the loop: no opened state to scan).
 LID_STOP = (1.62, 1.75)
 TEST_EVERY = 5  # seed % 5 == 0 is a held-out test seed (20 %, as the paper's 8:2 split)
 
