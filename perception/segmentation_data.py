@@ -45,8 +45,8 @@ class SegmentationDataConfig:
     per_category: int = 80  # the shipped weights' data (models/segmentation.md)
     open_min: float = 0.25  # share of the joint range; the robot's single pull opens 0.6 on average (bench robot)
     open_max: float = 1.0
-    # Share of opened states drawn from [near_stop, 1] of the range instead: the loop's informed opening leaves 14 of
-    # bench_full67's 18 opened states at their stop and its bottom-hinged doors at 0.75-0.92.
+    # Share of opened states drawn from [near_stop, 1] of the range instead: the loop's informed opening leaves 13 of
+    # bench_full67's 17 opened states at their stop and its bottom-hinged doors at 0.75-0.92.
     near_stop_share: float = 0.0
     near_stop: float = 0.75
     workers: int = 2
@@ -183,4 +183,4 @@ def built_with(data: Path) -> str:
     """The options a dataset was built with beyond the defaults, as the data command takes them (for a model card)."""
     defaults = dc.asdict(SegmentationDataConfig())
     given = {k: v for k, v in (data_settings(data) or {}).items() if k in defaults and v != defaults[k]}
-    return "".join(f" --{k.replace('_', '-')} {v:g}" if isinstance(v, float) else f" --{k.replace('_', '-')} {v}" for k, v in given.items())
+    return "".join(f" --{k.replace('_', '-')} {format(v, 'g') if isinstance(v, float) else v}" for k, v in given.items())
