@@ -356,7 +356,7 @@ def bench_segmentation(split: str, per_category: int, work: Path, out: Path) -> 
     rows += [(f"{c}: mIoU start / end, A_seg start / end ({v['n_pairs']} pairs)", " / ".join(f"{v[k]:.4f}" for k in FIGURES), "-", "")
              for c, v in figures["per_category"].items()]
     rows.append(("motion vector", "ground truth + 5x the fit's error (said in the JSON)", "", ""))
-    rows += [(f"trained on ({names[v]})", d.split(";")[0], "", "") for v, d in figures["trained"].items()]
+    rows += [(f"trained on ({names[v]})", d, "", "") for v, d in figures["trained"].items()]
     return figures, rows
 
 
