@@ -23,7 +23,8 @@ from drake_recon.metrics import axis_errors, mean_iou, n_executed, segmentation_
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
 from perception.action_selection import best_candidate, hot_count, should_stop
 from perception.cloud_update import (FITTINGS_REACH, Cloud, door_fittings, labels_the_motion_allows, masked_exterior, merge, opened_amount,
-                                     outline_overlap, part_cloud, start_labels_the_motion_allows, update_static)
+                                     outline_overlap, part_cloud, start_labels_the_motion_allows, start_labels_the_panel_holds,
+                                     update_static)
 from perception.completion_net import CompletionNet
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
@@ -337,14 +338,19 @@ class Loop:
         fit = dc.replace(o.fit, range=opened_amount(S, L0, C1, L1, o.fit.type, o.fit.origin, o.fit.direction, o.fit.range))
         L1, n_off = labels_the_motion_allows(S, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
         L0, n_off0 = start_labels_the_motion_allows(S, L0, C1, L1, fit.type, fit.direction)
+        L0, n_on0 = start_labels_the_panel_holds(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
         record["segmentation"] = {"mIoU_start": mean_iou(L0, t0_labels, len(START_CLASSES)),
                                   "mIoU_end": mean_iou(L1, t1_labels, len(END_CLASSES)),
                                   "A_seg_start": segmentation_accuracy(L0, t0_labels),
                                   "A_seg_end": segmentation_accuracy(L1, t1_labels),
-                                  "end_moving_outside_rest_box": n_off, "start_moving_outside_opened_outline": n_off0}
+                                  "end_moving_outside_rest_box": n_off, "start_moving_outside_opened_outline": n_off0,
+                                  "start_static_inside_panel_outline": n_on0}
         if n_off0:
             self.say(f"iter {k} | segmentation | {n_off0} points of the static cloud labelled moving lie outside the outline of the "
                      "drawer C1 shows opened: relabelled static")
+        if n_on0:
+            self.say(f"iter {k} | segmentation | {n_on0} points of the static cloud labelled static lie on the panel inside its "
+                     "outline at rest and opened: relabelled moving")
         if n_off:
             self.say(f"iter {k} | segmentation | {n_off} points of C1 labelled moving lie outside the object at rest once moved back: "
                      "relabelled static or revealed")

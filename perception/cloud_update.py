@@ -5,7 +5,8 @@ C0's own points win (they were seen at rest, the state the model is built in). P
 the moving part's points of both states, C1's brought back into the rest pose by the
 inverse of the fitted motion, merged the same way: the completion network's input.
 C1's labels are held to the fitted motion first (``labels_the_motion_allows``), and C0's to the
-outline of the drawer C1 shows opened (``start_labels_the_motion_allows``). Everything
+outline of the drawer C1 shows opened (``start_labels_the_motion_allows``) or of the door's or lid's
+panel at rest and opened (``start_labels_the_panel_holds``). Everything
 here is in the world frame (metres), as the robot's scans are.
 """
 
@@ -15,7 +16,7 @@ import dataclasses as dc
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
+from scipy.spatial import Delaunay, QhullError, cKDTree
 from scipy.spatial.transform import Rotation
 
 from perception.action_selection import PART_MASK_MARGIN, off_seam
@@ -120,6 +121,41 @@ def start_labels_the_motion_allows(c0: Cloud, labels0: np.ndarray, c1: Cloud, la
     return labels, len(off)
 
 
+def start_labels_the_panel_holds(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str,
+                                 origin: np.ndarray, direction: np.ndarray, amount: float) -> tuple[np.ndarray, int]:
+    """C0's labels with the static points on a door's or lid's panel made moving, and how many: those within
+    REST_BOX_MARGIN of P0's dominant plane and inside both the panel's outlines on it, P0's and that of P1 moved
+    back (within NEAR_P0 of the plane, as ``part_cloud`` keeps it). Both outlines must hold a point, so a stray
+    label on a neighbour's front, coplanar with a door, takes nothing with it. The network left a band 15 cm
+    high across storage seed 0 nested's door static (this puts 865 points back on it, 855 of them the door's; stop 56), and
+    the part's cloud, P0 plus P1 cut at NEAR_P0 from it, kept the gap: the exterior map's mask then left the
+    band hot, and the loop pulled the reconstructed door three times more. A drawer's is ``start_labels_the_motion_allows``."""
+    p0, p1 = c0.points[labels0 == MOVING], c1.points[labels1 == MOVING]
+    if joint_type != "revolute" or len(p0) < 30 or len(p1) < 30:
+        return labels0, 0
+    normal, inliers = dominant_plane(p0, PANEL_THICKNESS)
+    if inliers.sum() < PANEL_INLIERS * len(p0):
+        return labels0, 0
+    height = float(np.median(p0[inliers] @ normal))
+    back = undo_motion(Cloud(p1, np.zeros_like(p1)), joint_type, origin, direction, amount).points
+    back = back[np.abs(back @ normal - height) < NEAR_P0]
+    candidates = np.flatnonzero((labels0 == STATIC) & (np.abs(c0.points @ normal - height) < REST_BOX_MARGIN))
+    across = _across_axes(normal)
+    on = c0.points[candidates] @ across.T
+    held = candidates[_inside_hull(p0[inliers] @ across.T, on) & _inside_hull(back @ across.T, on)]
+    labels = labels0.copy()
+    labels[held] = MOVING
+    return labels, len(held)
+
+
+def _inside_hull(outline: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Which 2D ``points`` lie inside the convex hull of ``outline`` (none where it spans no area)."""
+    try:
+        return Delaunay(outline).find_simplex(points) >= 0
+    except QhullError:  # under three points, or all on a line
+        return np.zeros(len(points), bool)
+
+
 def undo_motion(cloud: Cloud, joint_type: str, origin: np.ndarray, direction: np.ndarray, amount: float) -> Cloud:
     """Move points of the opened state back to the rest pose: the fitted motion, inverted."""
     d = np.asarray(direction, float) / np.linalg.norm(direction)
@@ -169,18 +205,18 @@ def panel_angle(p0: np.ndarray, p1: np.ndarray, direction: np.ndarray, near: flo
     d = np.asarray(direction, float) / np.linalg.norm(direction)
     normals = []
     for points in (p0, p1):
-        normal, n_inliers = dominant_plane(np.asarray(points, float), PANEL_THICKNESS)
+        normal, inliers = dominant_plane(np.asarray(points, float), PANEL_THICKNESS)
         n = normal - d * np.dot(normal, d)
-        if n_inliers < PANEL_INLIERS * len(points) or np.linalg.norm(n) < PANEL_ACROSS_AXIS:
+        if inliers.sum() < PANEL_INLIERS * len(points) or np.linalg.norm(n) < PANEL_ACROSS_AXIS:
             return None
         normals.append(n / np.linalg.norm(n))
     a = np.arctan2(np.dot(np.cross(*normals), d), np.dot(*normals))
     return float(a + np.pi * np.round((near - a) / np.pi))
 
 
-def dominant_plane(points: np.ndarray, threshold: float, iterations: int = 500, seed: int = 0) -> tuple[np.ndarray, int]:
+def dominant_plane(points: np.ndarray, threshold: float, iterations: int = 500, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """The unit normal of the plane most ``points`` lie within ``threshold`` of (RANSAC over seeded triples,
-    refitted to its inliers by least squares) and how many lie there. By hand, because Open3D 0.20's seeded
+    refitted to its inliers by least squares) and which points lie there. By hand, because Open3D 0.20's seeded
     ``segment_plane`` does not repeat: four copies of one call on trash can seed 0's lid points, run at once,
     gave two planes 0.97 degrees apart, and two runs of that can gave opened angles 0.44 degrees apart."""
     rng = np.random.default_rng(seed)
@@ -189,7 +225,7 @@ def dominant_plane(points: np.ndarray, threshold: float, iterations: int = 500, 
     length = np.linalg.norm(n, axis=1)
     n, o = n[length > 1e-12] / length[length > 1e-12, None], triples[length > 1e-12, 0]
     if not len(n):
-        return np.array([0.0, 0.0, 1.0]), 0
+        return np.array([0.0, 0.0, 1.0]), np.zeros(len(points), bool)
     near = np.abs(points @ n.T - np.einsum("kc,kc->k", o, n)) < threshold  # (points, hypotheses)
     best = int(np.argmax(near.sum(0)))
     normal, inliers = n[best], near[:, best]
@@ -199,7 +235,7 @@ def dominant_plane(points: np.ndarray, threshold: float, iterations: int = 500, 
         c = points[inliers].mean(0)
         normal = np.linalg.svd(points[inliers] - c)[2][-1]
         inliers = np.abs((points - c) @ normal) < threshold
-    return normal, int(inliers.sum())
+    return normal, inliers
 
 
 def open3d_cloud(points: np.ndarray) -> o3d.geometry.PointCloud:

@@ -13,8 +13,8 @@ from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
 from drake_recon.objects.categories import generate
 from perception.cloud_update import (PANEL_THICKNESS, Cloud, dominant_plane, door_fittings, labels_the_motion_allows, masked_exterior,
-                                     merge, opened_amount, panel_angle, part_cloud, start_labels_the_motion_allows, undo_motion,
-                                     update_static)
+                                     merge, opened_amount, panel_angle, part_cloud, start_labels_the_motion_allows,
+                                     start_labels_the_panel_holds, undo_motion, update_static)
 from perception.segmentation_data import (MOVING, REVEALED, STATIC, SegmentationDataConfig, build_dataset, built_with, make_pair,
                                          object_pairs)
 from perception.segmentation_net import VARIANTS, VOTE_DRAWS, SegmentationNet, SegmentationNetConfig, vote
@@ -356,6 +356,38 @@ def test_c0_points_outside_the_opened_drawers_outline_are_taken_off_it():
     assert n_door == 0 and (door_labels == labels0).all()
 
 
+def test_c0_points_on_a_doors_panel_inside_its_outlines_are_put_on_it():
+    rng = np.random.default_rng(7)
+    # C0: a door's front at x = 0.3 (y 0-0.5, z 0.2-0.9, hinge at y = 0) under a drawer's front in the same plane (z 0.92-1.1);
+    # the network left a band across the door (z 0.5-0.6) static and put 5 points of the drawer on the door.
+    door = np.column_stack([np.full(1200, 0.3), rng.uniform(0, 0.5, 1200), rng.uniform(0.2, 0.9, 1200)])
+    drawer = np.column_stack([np.full(300, 0.3), rng.uniform(0, 0.5, 300), rng.uniform(0.92, 1.1, 300)])
+    frame = np.column_stack([rng.uniform(0.0, 0.3, 200), np.full(200, -0.02), rng.uniform(0.2, 0.9, 200)])  # a side wall
+    points = np.vstack([door, drawer, frame]) + rng.normal(0, 0.003, (1700, 3)) * [1, 0, 0]
+    c0 = Cloud(points, np.tile([1.0, 0, 0], (1700, 1)))
+    band = (door[:, 2] > 0.5) & (door[:, 2] < 0.6)
+    stray = np.zeros(300, bool)
+    stray[:5] = True
+    labels0 = np.r_[np.where(band, STATIC, MOVING), np.where(stray, MOVING, STATIC), np.full(200, STATIC)]
+    # C1: the door turned 1.4 rad about its hinge (z axis through (0.3, 0)), its inner face 2 cm behind the front seen, all moving.
+    hinge, axis, angle = np.array([0.3, 0.0, 0.0]), np.array([0, 0, 1.0]), 1.4
+    inner = door - [0.02, 0, 0]
+    opened = (inner - hinge) @ Rotation.from_rotvec(angle * axis).as_matrix().T + hinge
+    c1 = Cloud(np.vstack([opened, drawer, frame]), np.tile([0, 1.0, 0], (1700, 1)))
+    labels1 = np.r_[np.full(1200, MOVING), np.full(500, STATIC)]
+    labels, n_on = start_labels_the_panel_holds(c0, labels0, c1, labels1, "revolute", hinge, axis, angle)
+    assert (labels[:1200] == MOVING).all() and n_on == band.sum() > 100  # the band is the door's again
+    assert (labels[1200:] == labels0[1200:]).all()  # the drawer and the wall keep their labels: outside the opened door's outline
+    # With the opened door's outline a sliver (C1 showed little of it), the rest labels stay the network's.
+    few = np.r_[door[:, 1] < 0.02, np.zeros(500, bool)]
+    same, n_same = start_labels_the_panel_holds(c0, labels0, c1, np.where(few, MOVING, STATIC), "revolute", hinge, axis, angle)
+    assert (same[1200:1500] == labels0[1200:1500]).all() and ((same != labels0) <= np.r_[band, np.zeros(500, bool)]).all()
+    assert n_same < band.sum() / 4
+    # A drawer's rest labels are ``start_labels_the_motion_allows``'s.
+    drawer_labels, n_drawer = start_labels_the_panel_holds(c0, labels0, c1, labels1, "prismatic", hinge, [1.0, 0, 0], 0.3)
+    assert n_drawer == 0 and (drawer_labels == labels0).all()
+
+
 def test_update_removes_the_part_adds_the_revealed_interior_and_deduplicates():
     c0 = Cloud(np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0]]), np.tile([0, 0, 1.0], (3, 1)))
     c1 = Cloud(np.array([[0.001, 0, 0], [5.0, 0, 0], [3.0, 0, 0]]), np.tile([0, 1.0, 0], (3, 1)))
@@ -401,7 +433,8 @@ def test_the_dominant_plane_is_one_face_of_a_panel_and_the_same_every_time():
     back = rng.uniform(0, 0.5, (300, 1)) * u + rng.uniform(0, 0.8, (300, 1)) * v - 0.02 * normal
     handle = 0.25 * u + rng.uniform(0.3, 0.5, (60, 1)) * v + 0.04 * normal
     points = np.concatenate([face, back, handle]) + rng.normal(0, 0.002, (1260, 3))
-    found, n_inliers = dominant_plane(points, PANEL_THICKNESS)
-    assert np.degrees(np.arccos(abs(found @ normal))) < 0.5 and 700 < n_inliers < 950  # the front face, not the back
+    found, inliers = dominant_plane(points, PANEL_THICKNESS)
+    assert np.degrees(np.arccos(abs(found @ normal))) < 0.5 and 700 < inliers.sum() < 950  # the front face, not the back
+    assert inliers[:900].mean() > 0.9 and not inliers[900:].any()
     again = dominant_plane(points, PANEL_THICKNESS)
-    assert np.array_equal(found, again[0]) and n_inliers == again[1]
+    assert np.array_equal(found, again[0]) and np.array_equal(inliers, again[1])
