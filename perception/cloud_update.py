@@ -16,7 +16,7 @@ import dataclasses as dc
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import Delaunay, QhullError, cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 from scipy.spatial.transform import Rotation
 
 from perception.action_selection import PART_MASK_MARGIN, off_seam
@@ -33,6 +33,9 @@ REST_BOX_MARGIN = 0.02  # m; about the scans' noise and registration error at th
 # PANEL_ACROSS_AXIS (sine) off the hinge's direction, as a plane holding the hinge does.
 PANEL_INLIERS, PANEL_THICKNESS, PANEL_ACROSS_AXIS = 0.2, 0.005, 0.8
 REFITS = 3  # least-squares refits of the best RANSAC plane, each to the points within the threshold of the last
+# m; a static point this near a panel's outline is the seam's (a frame's edge, a neighbour's front): on the demo's door, 19
+# of 33 points inside both outlines were not the door's, 2 of 8 past 1 cm in (stop 56)
+PANEL_SEAM = 0.01
 
 
 @dc.dataclass
@@ -124,12 +127,12 @@ def start_labels_the_motion_allows(c0: Cloud, labels0: np.ndarray, c1: Cloud, la
 def start_labels_the_panel_holds(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str,
                                  origin: np.ndarray, direction: np.ndarray, amount: float) -> tuple[np.ndarray, int]:
     """C0's labels with the static points on a door's or lid's panel made moving, and how many: those within
-    REST_BOX_MARGIN of P0's dominant plane and inside both the panel's outlines on it, P0's and that of P1 moved
-    back (within NEAR_P0 of the plane, as ``part_cloud`` keeps it). Both outlines must hold a point, so a stray
-    label on a neighbour's front, coplanar with a door, takes nothing with it. The network left a band 15 cm
-    high across storage seed 0 nested's door static (this puts 865 points back on it, 855 of them the door's; stop 56), and
-    the part's cloud, P0 plus P1 cut at NEAR_P0 from it, kept the gap: the exterior map's mask then left the
-    band hot, and the loop pulled the reconstructed door three times more. A drawer's is ``start_labels_the_motion_allows``."""
+    REST_BOX_MARGIN of P0's dominant plane and inside both the panel's outlines on it by PANEL_SEAM, P0's and that of
+    P1 moved back (within NEAR_P0 of the plane, as ``part_cloud`` keeps it). Both outlines must hold a point, so a
+    stray label on a neighbour's front, coplanar with a door, takes nothing with it. The network left a band 15 cm
+    high across storage seed 0 nested's door static, and the part's cloud, P0 plus P1 cut at NEAR_P0 from it, kept the
+    gap: the exterior map's mask then left the band hot, and the loop pulled the reconstructed door three times more
+    (stop 56; this puts 817 points back on it, 816 of them the door's). A drawer's is ``start_labels_the_motion_allows``."""
     p0, p1 = c0.points[labels0 == MOVING], c1.points[labels1 == MOVING]
     if joint_type != "revolute" or len(p0) < 30 or len(p1) < 30:
         return labels0, 0
@@ -142,18 +145,19 @@ def start_labels_the_panel_holds(c0: Cloud, labels0: np.ndarray, c1: Cloud, labe
     candidates = np.flatnonzero((labels0 == STATIC) & (np.abs(c0.points @ normal - height) < REST_BOX_MARGIN))
     across = _across_axes(normal)
     on = c0.points[candidates] @ across.T
-    held = candidates[_inside_hull(p0[inliers] @ across.T, on) & _inside_hull(back @ across.T, on)]
+    held = candidates[_inside_outline(p0[inliers] @ across.T, on) & _inside_outline(back @ across.T, on)]
     labels = labels0.copy()
     labels[held] = MOVING
     return labels, len(held)
 
 
-def _inside_hull(outline: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Which 2D ``points`` lie inside the convex hull of ``outline`` (none where it spans no area)."""
+def _inside_outline(outline: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Which 2D ``points`` lie inside the convex hull of ``outline`` by at least PANEL_SEAM (none where it spans no area)."""
     try:
-        return Delaunay(outline).find_simplex(points) >= 0
+        facets = ConvexHull(outline).equations  # outward normals and offsets: negative inside
     except QhullError:  # under three points, or all on a line
         return np.zeros(len(points), bool)
+    return np.all(points @ facets[:, :2].T + facets[:, 2] <= -PANEL_SEAM, axis=1)
 
 
 def undo_motion(cloud: Cloud, joint_type: str, origin: np.ndarray, direction: np.ndarray, amount: float) -> Cloud:
