@@ -155,7 +155,7 @@ def _inside_outline(outline: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Which 2D ``points`` lie inside the convex hull of ``outline`` by at least PANEL_SEAM (none where it spans no area)."""
     try:
         facets = ConvexHull(outline).equations  # outward normals and offsets: negative inside
-    except QhullError:  # under three points, or all on a line
+    except (QhullError, ValueError):  # no point, under three, or all on a line
         return np.zeros(len(points), bool)
     return np.all(points @ facets[:, :2].T + facets[:, 2] <= -PANEL_SEAM, axis=1)
 

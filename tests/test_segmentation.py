@@ -385,6 +385,11 @@ def test_c0_points_on_a_doors_panel_inside_its_outlines_are_put_on_it():
     same, n_same = start_labels_the_panel_holds(c0, labels0, c1, np.where(few, MOVING, STATIC), "revolute", hinge, axis, angle)
     assert (same[1200:1500] == labels0[1200:1500]).all() and ((same != labels0) <= np.r_[band, np.zeros(500, bool)]).all()
     assert n_same < band.sum() / 4
+    # P1 moved back nowhere near the panel (mislabelled, or a fit far off): no outline, nothing put on it.
+    far = np.column_stack([rng.uniform(2.2, 2.4, 100), np.zeros(100), rng.uniform(0.2, 0.9, 100)])
+    kept, n_kept = start_labels_the_panel_holds(c0, labels0, Cloud(far, np.tile([0, 1.0, 0], (100, 1))), np.full(100, MOVING),
+                                                "revolute", hinge, axis, angle)
+    assert n_kept == 0 and (kept == labels0).all()
     # A drawer's rest labels are ``start_labels_the_motion_allows``'s.
     drawer_labels, n_drawer = start_labels_the_panel_holds(c0, labels0, c1, labels1, "prismatic", hinge, [1.0, 0, 0], 0.3)
     assert n_drawer == 0 and (drawer_labels == labels0).all()
