@@ -376,9 +376,9 @@ def test_c0_points_on_a_doors_panel_inside_its_outlines_are_put_on_it():
     c1 = Cloud(np.vstack([opened, drawer, frame]), np.tile([0, 1.0, 0], (1700, 1)))
     labels1 = np.r_[np.full(1200, MOVING), np.full(500, STATIC)]
     labels, n_on = start_labels_the_panel_holds(c0, labels0, c1, labels1, "revolute", hinge, axis, angle)
-    inner = band & (door[:, 1] > PANEL_SEAM + 0.005) & (door[:, 1] < 0.5 - PANEL_SEAM - 0.005)
-    assert (labels[:1200][inner] == MOVING).all() and inner.sum() <= n_on <= band.sum()  # the band is the door's again
-    assert (labels[:1200][~band] == MOVING).all() and inner.sum() > 100  # but for its ends at the seam
+    clear_of_seam = band & (door[:, 1] > PANEL_SEAM + 0.005) & (door[:, 1] < 0.5 - PANEL_SEAM - 0.005)
+    assert (labels[:1200][clear_of_seam] == MOVING).all() and clear_of_seam.sum() <= n_on <= band.sum()  # the band is the door's again
+    assert (labels[:1200][~band] == MOVING).all() and clear_of_seam.sum() > 100  # but for its ends at the seam
     assert (labels[1200:] == labels0[1200:]).all()  # the drawer and the wall keep their labels: outside the opened door's outline
     # With the opened door's outline a sliver (C1 showed little of it), the rest labels stay the network's.
     few = np.r_[door[:, 1] < 0.02, np.zeros(500, bool)]
