@@ -133,14 +133,14 @@ def start_labels_the_panel_holds(c0: Cloud, labels0: np.ndarray, c1: Cloud, labe
     high across storage seed 0 nested's door static, and the part's cloud, P0 plus P1 cut at NEAR_P0 from it, kept the
     gap: the exterior map's mask then left the band hot, and the loop pulled the reconstructed door three times more
     (stop 56; this puts 817 points back on it, 816 of them the door's). A drawer's is ``start_labels_the_motion_allows``."""
-    p0, p1 = c0.points[labels0 == MOVING], c1.points[labels1 == MOVING]
+    p0, p1 = c0.points[labels0 == MOVING], c1.subset(labels1 == MOVING)
     if joint_type != "revolute" or len(p0) < 30 or len(p1) < 30:
         return labels0, 0
     normal, inliers = dominant_plane(p0, PANEL_THICKNESS)
     if inliers.sum() < PANEL_INLIERS * len(p0):
         return labels0, 0
     height = float(np.median(p0[inliers] @ normal))
-    back = undo_motion(Cloud(p1, np.zeros_like(p1)), joint_type, origin, direction, amount).points
+    back = undo_motion(p1, joint_type, origin, direction, amount).points
     back = back[np.abs(back @ normal - height) < NEAR_P0]
     candidates = np.flatnonzero((labels0 == STATIC) & (np.abs(c0.points @ normal - height) < REST_BOX_MARGIN))
     across = _across_axes(normal)
