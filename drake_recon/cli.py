@@ -124,6 +124,8 @@ def cmd_data(args) -> None:
 
 def cmd_train(args) -> None:
     data = args.data or f"data/{args.kind}"
+    if args.oversample and args.kind not in ("interaction", "segmentation"):
+        raise InputError(f"--oversample is for interaction and segmentation, not {args.kind}")
     if args.kind == "interaction":
         from perception.train_interaction import TrainConfig, train
 
@@ -135,7 +137,8 @@ def cmd_train(args) -> None:
         from perception.train_segmentation import SegTrainConfig, train
 
         train(SegTrainConfig(data=data, variant=args.variant, out=args.out or "", seed=args.seed, init=args.init or "",
-                             **_given(args, "epochs", "batch", "threads", "start_weight", "lovasz_weight", "lr")), quiet=args.quiet)
+                             **_given(args, "epochs", "batch", "threads", "start_weight", "lovasz_weight", "lr"),
+                             **({"oversample": _draws(args.oversample)} if args.oversample else {})), quiet=args.quiet)
     elif args.kind == "completion":
         from perception.train_completion import CompletionTrainConfig, train
 
@@ -262,6 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, help="segmentation and completion (default: their training config's)")
     p.add_argument("--threads", type=int, help="PyTorch threads (default 2, the machine's cores; 1 each to train two networks side by side)")
     p.add_argument("--init", help="weights to go on from (interaction: what their net lacks of the current config starts at zero)")
+    p.add_argument("--oversample", nargs="+", metavar="CATEGORY=K",
+                   help="interaction and segmentation: draw each state or pair of CATEGORY K times an epoch "
+                        "(interaction's default trashcan=4: the lid is the only part facing up; segmentation's none)")
     p.add_argument("--lr", type=float, help="peak learning rate (default 2e-3 for interaction and segmentation, 1e-3 for "
                                             "completion; interaction's phase 2 at half)")
     g = p.add_argument_group("interaction")
@@ -270,8 +276,6 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--labels", choices=("rule", "where2act"), default="rule", help="label source (where2act: the baseline)")
     g.add_argument("--map-target", choices=("labels", "critic"), default="labels",
                    help="the interactability map's target with rule labels: the best labelled pull, or the critic's mean (the paper's)")
-    g.add_argument("--oversample", nargs="+", metavar="CATEGORY=K",
-                   help="draw each state of CATEGORY K times an epoch (default trashcan=4: the lid is the only part facing up)")
     g = p.add_argument_group("segmentation")
     g.add_argument("--variant", choices=("full", "wo_motion", "baseline"), default="full",
                    help="the paper's network or one of its two ablations")

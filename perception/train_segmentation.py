@@ -54,6 +54,7 @@ class SegTrainConfig:
     start_weight: float = 0.6
     lovasz_weight: float = 0.0  # beside the cross-entropy, on both scans with the same start/end shares
     init: str = ""  # weights to go on from (a fine-tune)
+    oversample: tuple = ()  # ((category, K), ...): each of its pairs drawn K times an epoch
     updated_share: float = 0.5  # pairs whose C0 is the loop's update after another part
     yaw_jitter_deg: float = 15.0
     misregistration: tuple = (0.004, 0.5)  # normalised units and degrees (sigma) of C1 against C0
@@ -175,13 +176,15 @@ def train(config: SegTrainConfig, quiet: bool = False) -> dict:
         raise InputError(f"no movable part in the training data of {config.data}")
     val = validation_pairs(load_objects(val_files)) if val_files else []
     say = (lambda *_: None) if quiet else (lambda m: print(f"[train] {m}", file=sys.stderr, flush=True))
-    say(f"segmentation ({config.variant}): {len(items)} training pairs from {len(objects)} objects, {len(val)} validation pairs")
+    say(f"segmentation ({config.variant}): {len(items)} training pairs from {len(objects)} objects, {len(val)} validation pairs"
+        + (", oversampled " + ", ".join(f"{c} x{k}" for c, k in config.oversample) if config.oversample else ""))
     net = SegmentationNet.load(Path(config.init)) if config.init else SegmentationNet(SegmentationNetConfig(variant=config.variant))
     if net.config.variant != config.variant:
         raise InputError(f"{config.init} holds the {net.config.variant!r} variant, not {config.variant!r}")
     before = getattr(net, "card", {}).get("facts", {})
+    draws = np.repeat(np.arange(len(items)), [dict(config.oversample).get(objects[i]["category"], 1) for i, _ in items])
     opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(config.epochs * math.ceil(len(items) / config.batch), 1))
+    decay = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(config.epochs * math.ceil(len(draws) / config.batch), 1))
     out = Path(config.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     log_path = out.with_suffix(".csv")
@@ -194,7 +197,7 @@ def train(config: SegTrainConfig, quiet: bool = False) -> dict:
         log.writerow(columns)
         log.writerows(earlier)
         for epoch in range(config.epochs):
-            order = rng.permutation(len(items))
+            order = rng.permutation(draws)
             bar = tqdm(range(0, len(order), config.batch), desc=f"epoch {epoch + 1}/{config.epochs}", unit="batch",
                        file=sys.stderr, disable=quiet)
             for s in bar:
@@ -230,6 +233,7 @@ def train(config: SegTrainConfig, quiet: bool = False) -> dict:
          "command": f"drake-recon train segmentation --variant {config.variant} --data {config.data} "
                     f"--out {shown(out)} --epochs {config.epochs} --start-weight {config.start_weight:g}"
                     + (f" --lovasz-weight {config.lovasz_weight:g}" if config.lovasz_weight else "")
+                    + (" --oversample " + " ".join(f"{c}={k}" for c, k in config.oversample) if config.oversample else "")
                     + (f" --init {shown(Path(config.init))} --lr {config.lr:g}" if config.init else ""),
          **({"continued_from": lineage(config.init, before)} if config.init else {}),
          "loss": f"cross-entropy{f' + {config.lovasz_weight:g} Lovász-softmax' if config.lovasz_weight else ''}, "

@@ -29,11 +29,14 @@ def test_cli_errors_are_one_line_with_exit_code_2(tmp_path, capsys):
              ["scan", "--category", "storage", "--seed", "2", "--open", "nope=1", "--out", str(tmp_path)],
              ["generate", "--seed", "1", "--out", str(tmp_path)],
              ["generate", "--category", "oven", "--seed", "1", "--variant", "nested", "--out", str(tmp_path)],
-             ["scan", "--object", str(tmp_path / "missing.urdf"), "--out", str(tmp_path / "s")]]
+             ["scan", "--object", str(tmp_path / "missing.urdf"), "--out", str(tmp_path / "s")],
+             ["train", "completion", "--oversample", "table=3", "--out", str(tmp_path / "c.pt")],
+             ["train", "segmentation", "--oversample", "tables=3", "--out", str(tmp_path / "s.pt")]]
     for argv in cases:
         assert main(argv) == 2, argv
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith("drake-recon: error:"), err
+        assert "--oversample" in err[0] or "--oversample" not in argv, err
 
 
 def test_bench_scan_writes_json_and_markdown(tmp_path):

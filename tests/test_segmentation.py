@@ -160,6 +160,16 @@ def test_a_fine_tune_goes_on_from_weights_and_says_so(tiny_segmentation, tmp_pat
         train(SegTrainConfig(data=data, out=str(tmp_path / "x.pt"), variant="baseline", epochs=1, init=str(out)), quiet=True)
 
 
+def test_an_oversampled_category_is_drawn_that_many_times_an_epoch(tiny_segmentation, tmp_path):
+    out, _ = tiny_segmentation
+    data = SegmentationNet.load(out).card["config"]["train"]["data"]
+    x3 = tmp_path / "x3.pt"
+    card = train(SegTrainConfig(data=data, out=str(x3), epochs=1, batch=2, threads=1, oversample=(("storage", 3),)), quiet=True)
+    steps = {w: len(w.with_suffix(".csv").read_text().splitlines()) - 1 for w in (out, x3)}
+    assert steps[x3] == 3 * steps[out]
+    assert "--oversample storage=3" in card["facts"]["command"]
+
+
 def test_leaf_system_labels_every_point_of_the_whole_scans(tiny_segmentation, pairs_data):
     net = SegmentationNet.load(tiny_segmentation[0])
     system = SegmentationSystem(net, seed=3)
