@@ -30,7 +30,7 @@ from drake_recon.config import MODELS_DIR, PAPER
 from drake_recon.errors import InputError
 from perception.interaction_net import InteractionNet, InteractionNetConfig
 from perception.object_datasets import object_of, split_files
-from perception.weights import lineage, model_card, publish, shown
+from perception.weights import lineage, model_card, oversample_option, publish, shown
 from perception.interaction_rules import cone_directions
 
 LOSS_WEIGHTS = (1.0, 1.0, 50.0)  # critic, proposal, interactability (the paper)
@@ -279,7 +279,7 @@ def train(config: TrainConfig, quiet: bool = False) -> dict:
          "command": f"drake-recon train interaction --data {config.data} --labels {config.labels} --out {shown(out)} "
                     f"--epochs-critic {config.epochs_critic} --epochs-joint {config.epochs_joint}"
                     + (f" --init {shown(Path(config.init))} --lr {config.lr:g}" if config.init else "")
-                    + (" --oversample " + " ".join(f"{c}={k}" for c, k in config.oversample) if config.oversample else ""),
+                    + oversample_option(config.oversample),
          **({"continued_from": lineage(config.init, before)} if config.init else {}),
          "oversampled": ", ".join(f"{c} x{k}" for c, k in config.oversample) or "none",
          "loss_weights": "critic 1, proposal 1, interactability 50",

@@ -35,7 +35,7 @@ from drake_recon.metrics import mean_iou, segmentation_accuracy
 from perception.object_datasets import object_of, split_files
 from perception.segmentation_data import END_CLASSES, START_CLASSES, MotionNoise, ScanPair, built_with, make_pair
 from perception.segmentation_net import SegmentationNet, SegmentationNetConfig
-from perception.weights import earlier_log, lineage, model_card, publish, shown
+from perception.weights import earlier_log, lineage, model_card, oversample_option, publish, shown
 
 MODEL_FILES = {"full": "segmentation.pt", "wo_motion": "segmentation_wo_motion.pt", "baseline": "segmentation_baseline.pt"}
 
@@ -233,7 +233,7 @@ def train(config: SegTrainConfig, quiet: bool = False) -> dict:
          "command": f"drake-recon train segmentation --variant {config.variant} --data {config.data} "
                     f"--out {shown(out)} --epochs {config.epochs} --start-weight {config.start_weight:g}"
                     + (f" --lovasz-weight {config.lovasz_weight:g}" if config.lovasz_weight else "")
-                    + (" --oversample " + " ".join(f"{c}={k}" for c, k in config.oversample) if config.oversample else "")
+                    + oversample_option(config.oversample)
                     + (f" --init {shown(Path(config.init))} --lr {config.lr:g}" if config.init else ""),
          **({"continued_from": lineage(config.init, before)} if config.init else {}),
          "loss": f"cross-entropy{f' + {config.lovasz_weight:g} Lovász-softmax' if config.lovasz_weight else ''}, "

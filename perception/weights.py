@@ -45,6 +45,11 @@ def shown(path: Path) -> str:
         return str(path)
 
 
+def oversample_option(oversample: tuple) -> str:
+    """The training command's ``--oversample`` words for ((category, K), ...); none for none."""
+    return " --oversample " + " ".join(f"{c}={k}" for c, k in oversample) if oversample else ""
+
+
 def earlier_log(init: str, columns: list[str]) -> tuple[list[list[str]], int, int, float]:
     """The loss log of the weights a run goes on from, as rows of ``columns`` (blank where that log had none), and the
     epoch, step and wall time to go on from: a continued run's log holds the whole curve."""
