@@ -22,9 +22,9 @@ from drake_recon.interact_job import (INNER_SCAN_POINTS, MIN_OPENED, Action, Loo
 from drake_recon.metrics import axis_errors, mean_iou, n_executed, segmentation_accuracy
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
 from perception.action_selection import best_candidate, hot_count, should_stop
-from perception.cloud_update import (FITTINGS_REACH, Cloud, door_fittings, labels_the_motion_allows, masked_exterior, merge, opened_amount,
-                                     outline_overlap, part_cloud, start_labels_the_motion_allows, start_labels_the_panel_holds,
-                                     update_static)
+from perception.cloud_update import (FITTINGS_REACH, Cloud, door_fittings, labels_the_motion_allows, labels_the_rest_part_holds,
+                                     masked_exterior, merge, opened_amount, outline_overlap, part_cloud,
+                                     start_labels_the_motion_allows, start_labels_the_panel_holds, update_static)
 from perception.completion_net import CompletionNet
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
@@ -339,12 +339,13 @@ class Loop:
         L1, n_off = labels_the_motion_allows(S, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
         L0, n_off0 = start_labels_the_motion_allows(S, L0, C1, L1, fit.type, fit.direction)
         L0, n_on0 = start_labels_the_panel_holds(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
+        L1, n_on = labels_the_rest_part_holds(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range)
         record["segmentation"] = {"mIoU_start": mean_iou(L0, t0_labels, len(START_CLASSES)),
                                   "mIoU_end": mean_iou(L1, t1_labels, len(END_CLASSES)),
                                   "A_seg_start": segmentation_accuracy(L0, t0_labels),
                                   "A_seg_end": segmentation_accuracy(L1, t1_labels),
                                   "end_moving_outside_rest_box": n_off, "start_moving_outside_opened_outline": n_off0,
-                                  "start_static_inside_panel_outline": n_on0}
+                                  "start_static_inside_panel_outline": n_on0, "end_static_on_rest_part": n_on}
         if n_off0:
             self.say(f"iter {k} | segmentation | {n_off0} points of the static cloud labelled moving lie outside the outline of the "
                      "drawer C1 shows opened: relabelled static")
@@ -354,6 +355,9 @@ class Loop:
         if n_off:
             self.say(f"iter {k} | segmentation | {n_off} points of C1 labelled moving lie outside the object at rest once moved back: "
                      "relabelled static or revealed")
+        if n_on:
+            self.say(f"iter {k} | segmentation | {n_on} points of C1 not labelled moving land on the part at rest once moved back: "
+                     "relabelled moving")
         segmentation_picture(self.to_norm(S.points), self.to_norm(c1.points), (L0, L1), (t0_labels, t1_labels),
                              self.to_norm(self.c0.camera_poses[0][:3, 3]), iter_dir / "segmentation.png", f"iteration {k}")
         self.clock("segmentation", t0)

@@ -4,7 +4,7 @@ Static cloud: C0 <- (C0 minus P0) plus P1_interior, de-duplicated on a voxel gri
 C0's own points win (they were seen at rest, the state the model is built in). Part cloud:
 the moving part's points of both states, C1's brought back into the rest pose by the
 inverse of the fitted motion, merged the same way: the completion network's input.
-C1's labels are held to the fitted motion first (``labels_the_motion_allows``), and C0's to the
+C1's labels are held to the fitted motion first (``labels_the_motion_allows``, ``labels_the_rest_part_holds``), and C0's to the
 outline of the drawer C1 shows opened (``start_labels_the_motion_allows``) or of the door's or lid's
 panel at rest and opened (``start_labels_the_panel_holds``). Everything
 here is in the world frame (metres), as the robot's scans are.
@@ -28,6 +28,8 @@ NEAR_P0 = 0.05  # m; P1 moved back lies this close to P0 (a part's thickness) or
 # m; how far behind a door's front its inner fittings reach (a fridge's bins stand 7 cm behind its 5 cm door)
 FITTINGS_REACH = 0.15
 REST_BOX_MARGIN = 0.02  # m; about the scans' noise and registration error at the box's faces
+# m; a C1 point the inverse motion puts this near P0, from C0's every point in its own place (``labels_the_rest_part_holds``)
+ON_REST_PART = 0.03
 # A door's or lid's panel (``panel_angle``): its plane holds this share of the part's points within
 # PANEL_THICKNESS (m; under a panel's thickness, so one face wins), and its normal stands at least
 # PANEL_ACROSS_AXIS (sine) off the hinge's direction, as a plane holding the hinge does.
@@ -102,6 +104,31 @@ def labels_the_motion_allows(c0: Cloud, c1: Cloud, labels1: np.ndarray, joint_ty
         seen = cKDTree(c0.points).query(c1.points[off], distance_upper_bound=NEW_TOLERANCE)[0] < NEW_TOLERANCE
         labels[off] = np.where(seen, STATIC, REVEALED)
     return labels, len(off)
+
+
+def labels_the_rest_part_holds(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str,
+                               origin: np.ndarray, direction: np.ndarray, amount: float) -> tuple[np.ndarray, int]:
+    """C1's labels with the points that the inverse motion puts on P0 made moving, and how many: a point not
+    labelled moving that lands within ON_REST_PART of C0's moving points, lies farther than that from every
+    point of C0 in its own place (a static face it stands on was seen there at rest) and moves at least twice
+    that (a door's strip at its hinge barely moves). Nothing static stands where the opened part does. A
+    fine-tune (runs/seg57, stop 57) called 398 of storage seed 5's door's 1,966 C1 points static, the door's
+    inner face among them, once the drawer over it had been opened (bench_full72, end mIoU 0.807): this puts
+    394 points on the door, all the door's (0.900). The shipped network's 17 pairs of bench_full71 gain 12, 7
+    of them the part's. The mirror of ``labels_the_motion_allows``."""
+    p0 = c0.points[labels0 == MOVING]
+    candidates = np.flatnonzero(labels1 != MOVING)
+    if len(p0) < 30 or not len(candidates):
+        return labels1, 0
+    points = c1.points[candidates]
+    back = undo_motion(c1.subset(candidates), joint_type, origin, direction, amount).points
+    on_p0 = cKDTree(p0).query(back, distance_upper_bound=ON_REST_PART)[0] < ON_REST_PART
+    seen_in_place = cKDTree(c0.points).query(points, distance_upper_bound=ON_REST_PART)[0] < ON_REST_PART
+    moves = np.linalg.norm(back - points, axis=1) > 2 * ON_REST_PART
+    held = candidates[on_p0 & ~seen_in_place & moves]
+    labels = labels1.copy()
+    labels[held] = MOVING
+    return labels, len(held)
 
 
 def start_labels_the_motion_allows(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray, joint_type: str,

@@ -12,7 +12,8 @@ from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
 from drake_recon.objects.categories import generate
-from perception.cloud_update import (PANEL_SEAM, PANEL_THICKNESS, Cloud, dominant_plane, door_fittings, labels_the_motion_allows,
+from perception.cloud_update import (ON_REST_PART, PANEL_SEAM, PANEL_THICKNESS, Cloud, dominant_plane, door_fittings,
+                                     labels_the_motion_allows, labels_the_rest_part_holds,
                                      masked_exterior, merge, opened_amount, panel_angle, part_cloud, start_labels_the_motion_allows,
                                      start_labels_the_panel_holds, undo_motion, update_static)
 from perception.segmentation_data import (MOVING, REVEALED, STATIC, SegmentationDataConfig, build_dataset, built_with, make_pair,
@@ -338,6 +339,37 @@ def test_c1_points_a_drawer_cannot_have_carried_are_taken_off_it():
     # A door's rest pose is the network's: its points move by the angle's error times their reach.
     door_labels, n_door = labels_the_motion_allows(c0, c1, labels1, "revolute", np.zeros(3), [0, 0, 1.0], 1.5)
     assert n_door == 0 and (door_labels == MOVING).all()
+
+
+def test_c1_points_the_inverse_motion_puts_on_the_door_at_rest_are_put_on_it():
+    rng = np.random.default_rng(6)
+    hinge, axis, angle = np.array([0.3, 0.0, 0.0]), np.array([0, 0, -1.0]), 1.4
+    turn = Rotation.from_rotvec(angle * axis).as_matrix()
+    # C0: a door's front at x = 0.3 (y 0-0.5, z 0.2-0.9, hinge at y = 0), a side wall at y = -0.02, and a neighbour's side
+    # standing 2.5 cm past where the door's front turns to, all labelled as they are.
+    door = np.column_stack([np.full(1000, 0.3), rng.uniform(0, 0.5, 1000), rng.uniform(0.2, 0.9, 1000)])
+    wall = np.column_stack([rng.uniform(-0.3, 0.3, 300), np.full(300, -0.02), rng.uniform(0.2, 0.9, 300)])
+    neighbour = (door[:200] + [0.025, 0, 0] - hinge) @ turn.T + hinge
+    c0 = Cloud(np.vstack([door, wall, neighbour]), np.tile([1.0, 0, 0], (1500, 1)))
+    labels0 = np.r_[np.full(1000, MOVING), np.full(500, STATIC)]
+    # C1: the door turned 1.4 rad out, its front labelled moving and its inner face, 2 cm behind, static; the wall and the
+    # neighbour where they were; a shelf inside.
+    front = (door - hinge) @ turn.T + hinge
+    inner = (door - [0.02, 0, 0] - hinge) @ turn.T + hinge
+    shelf = np.column_stack([rng.uniform(-0.25, 0.25, 200), rng.uniform(0.02, 0.48, 200), np.full(200, 0.5)])
+    c1 = Cloud(np.vstack([front, inner, wall, neighbour, shelf]), np.tile([0, 1.0, 0], (2700, 1)))
+    labels1 = np.r_[np.full(1000, MOVING), np.full(1500, STATIC), np.full(200, REVEALED)]
+    labels, n_on = labels_the_rest_part_holds(c0, labels0, c1, labels1, "revolute", hinge, axis, angle)
+    # The inner face but for its strip at the hinge, which barely moves: the turn's chord at its distance from the hinge.
+    away = 2 * np.hypot(0.02, door[:, 1]) * np.sin(angle / 2) > 2 * ON_REST_PART
+    assert (labels[1000:2000][away] == MOVING).all() and n_on == away.sum() > 800
+    assert (labels[1000:2000][~away] == STATIC).all()
+    # The wall, the neighbour (the inverse motion puts it on the door, but C0 saw it in its place) and the shelf keep theirs.
+    assert (labels[2000:] == labels1[2000:]).all()
+    assert (labels1[1000:2000] == STATIC).all()  # the network's labels are left as they were
+    # Without P0 (C0 labelled all static) there is no part at rest to hold anything.
+    kept, n_kept = labels_the_rest_part_holds(c0, np.full(1500, STATIC), c1, labels1, "revolute", hinge, axis, angle)
+    assert n_kept == 0 and (kept == labels1).all()
 
 
 def test_c0_points_outside_the_opened_drawers_outline_are_taken_off_it():
