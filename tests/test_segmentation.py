@@ -12,7 +12,7 @@ from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import mean_iou, segmentation_accuracy
 from drake_recon.objects.categories import generate
-from perception.cloud_update import (ON_REST_PART, PANEL_SEAM, PANEL_THICKNESS, Cloud, dominant_plane, door_fittings,
+from perception.cloud_update import (CARRIED, PANEL_SEAM, PANEL_THICKNESS, Cloud, dominant_plane, door_fittings,
                                      labels_the_motion_allows, labels_the_rest_part_holds,
                                      masked_exterior, merge, opened_amount, panel_angle, part_cloud, start_labels_the_motion_allows,
                                      start_labels_the_panel_holds, undo_motion, update_static)
@@ -360,9 +360,9 @@ def test_c1_points_the_inverse_motion_puts_on_the_door_at_rest_are_put_on_it():
     c1 = Cloud(np.vstack([front, inner, wall, neighbour, shelf]), np.tile([0, 1.0, 0], (2700, 1)))
     labels1 = np.r_[np.full(1000, MOVING), np.full(1500, STATIC), np.full(200, REVEALED)]
     labels, n_on = labels_the_rest_part_holds(c0, labels0, c1, labels1, "revolute", hinge, axis, angle)
-    # The inner face but for its strip at the hinge, which barely moves: the turn's chord at its distance from the hinge.
-    away = 2 * np.hypot(0.02, door[:, 1]) * np.sin(angle / 2) > 2 * ON_REST_PART
-    assert (labels[1000:2000][away] == MOVING).all() and n_on == away.sum() > 800
+    # The inner face but for its strip at the hinge, carried less than CARRIED: the turn's chord at its distance from the hinge.
+    away = 2 * np.hypot(0.02, door[:, 1]) * np.sin(angle / 2) > CARRIED
+    assert (labels[1000:2000][away] == MOVING).all() and n_on == away.sum() > 700
     assert (labels[1000:2000][~away] == STATIC).all()
     # The wall, the neighbour (the inverse motion puts it on the door, but C0 saw it in its place) and the shelf keep theirs.
     assert (labels[2000:] == labels1[2000:]).all()
