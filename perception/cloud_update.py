@@ -29,7 +29,7 @@ NEAR_P0 = 0.05  # m; P1 moved back lies this close to P0 (a part's thickness) or
 FITTINGS_REACH = 0.15
 REST_BOX_MARGIN = 0.02  # m; about the scans' noise and registration error at the box's faces
 # m; a C1 point the inverse motion puts this near P0, from C0's every point in its own place, and carried at least
-# CARRIED by the motion (``labels_the_rest_part_holds``): the frame at a door's hinge, 5-10 cm from the axis, moves 6-10 cm
+# CARRIED by the motion (``labels_the_rest_part_holds``): the body's points at a door's hinge side moved 6-10 cm
 ON_REST_PART, CARRIED = 0.03, 0.12
 # A door's or lid's panel (``panel_angle``): its plane holds this share of the part's points within
 # PANEL_THICKNESS (m; under a panel's thickness, so one face wins), and its normal stands at least
@@ -112,11 +112,11 @@ def labels_the_rest_part_holds(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels
     """C1's labels with the points that the inverse motion puts on P0 made moving, and how many: a point not
     labelled moving that lands within ON_REST_PART of C0's moving points, lies farther than that from every
     point of C0 in its own place (a static face it stands on was seen there at rest) and is carried at least
-    CARRIED (near a door's hinge the cabinet's frame lands on the door too: on the oracle's true labels of
-    bench_full74, twice ON_REST_PART let 57 points of it onto two doors, CARRIED 19). Nothing static stands
+    CARRIED (the body's points at a door's hinge side land on the door too: on the oracle's true labels of
+    bench_full74, twice ON_REST_PART let 57 such points onto two doors, CARRIED 19). Nothing static stands
     where the opened part does. A fine-tune (runs/seg57, stop 57) called 398 of storage seed 5's door's 1,966 C1
-    points static, the door's inner face among them, once the drawer over it had been opened (bench_full72, end
-    mIoU 0.807): this puts 392 points on the door, all the door's (0.900). It moves none of the shipped network's
+    points static once the drawer over it had been opened (bench_full72, end mIoU 0.807): this puts 392 points on
+    the door, all the door's (0.900). It moves none of the shipped network's
     17 pairs of bench_full71. The mirror of ``labels_the_motion_allows``."""
     p0 = c0.points[labels0 == MOVING]
     candidates = np.flatnonzero(labels1 != MOVING)
