@@ -116,8 +116,8 @@ def labels_the_rest_part_holds(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels
     bench_full74, twice ON_REST_PART let 57 such points onto two doors, CARRIED 19). Nothing static stands
     where the opened part does. A fine-tune (runs/seg57, stop 57) called 398 of storage seed 5's door's 1,966 C1
     points static once the drawer over it had been opened (bench_full72, end mIoU 0.807): this puts 392 points on
-    the door, all the door's (0.900). It moves none of the shipped network's
-    17 pairs of bench_full71. The mirror of ``labels_the_motion_allows``."""
+    the door, all the door's (0.900). It moves none of the shipped network's 17 pairs of bench_full71. The mirror
+    of ``labels_the_motion_allows``."""
     p0 = c0.points[labels0 == MOVING]
     candidates = np.flatnonzero(labels1 != MOVING)
     if len(p0) < 30 or not len(candidates):
