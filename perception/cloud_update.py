@@ -4,10 +4,10 @@ Static cloud: C0 <- (C0 minus P0) plus P1_interior, de-duplicated on a voxel gri
 C0's own points win (they were seen at rest, the state the model is built in). Part cloud:
 the moving part's points of both states, C1's brought back into the rest pose by the
 inverse of the fitted motion, merged the same way: the completion network's input.
-C1's labels are held to the fitted motion first (``labels_the_motion_allows``, ``labels_the_rest_part_holds``), and C0's to the
-outline of the drawer C1 shows opened (``start_labels_the_motion_allows``) or of the door's or lid's
-panel at rest and opened (``start_labels_the_panel_holds``). Everything
-here is in the world frame (metres), as the robot's scans are.
+C1's labels are held to the fitted motion first (``labels_the_motion_allows``), C0's to the outline
+of the drawer C1 shows opened (``start_labels_the_motion_allows``) or of the door's or lid's panel at
+rest and opened (``start_labels_the_panel_holds``), and C1's then to the part at rest
+(``labels_the_rest_part_holds``). Everything here is in the world frame (metres), as the robot's scans are.
 """
 
 from __future__ import annotations
