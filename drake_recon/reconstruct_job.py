@@ -200,7 +200,9 @@ def _resume(out: Path, truth: Truth, say) -> LoopState | None:
     for r in records:
         it = out / f"iter_{r['iteration']}"
         if (it / "scan.npz").is_file():
-            truth.add_scan(Scan.load(it / "scan.npz"))
+            c1 = Scan.load(it / "scan.npz")
+            truth.add_scan(c1)
+            state.opened_scans.append(c1)
         if r.get("result") == "reconstructed":
             f = r["fitted"]
             fit = FittedMotion(f["type"], np.asarray(f["origin"]), np.asarray(f["direction"]), f["range"], f["residual"], f["radius"])

@@ -28,7 +28,7 @@ from perception.cloud_update import (FITTINGS_REACH, Cloud, door_fittings, label
 from perception.completion_net import CompletionNet
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
-from perception.meshing import DEFAULT_MESHER, as_plates, mesh_cloud
+from perception.meshing import DEFAULT_MESHER, as_plates, carved, mesh_cloud
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan
 from perception.segmentation_data import END_CLASSES, MOVING, START_CLASSES, STATIC, motion_vector, pair_labels
@@ -105,6 +105,7 @@ class LoopState:
     parts: list = dc.field(default_factory=list)  # PartModel
     iterations: list = dc.field(default_factory=list)  # each iteration's record
     object_q: dict = dc.field(default_factory=dict)  # the simulated object's joints at the end (to resume the world)
+    opened_scans: list = dc.field(default_factory=list)  # every C1 (Scan): with C0, the free space that carves the body
 
     def keep(self, part: PartModel) -> None:
         """A new part, or one seen again (``repeated_part``) in the place of its earlier model."""
@@ -317,6 +318,7 @@ class Loop:
         c1 = scans[0]
         C1 = cloud_of(c1)
         self.truth.add_scan(c1)
+        state.opened_scans.append(c1)
         c1.save(iter_dir)
         record["registration_error_mm"] = c1.view_errors_mm.tolist()  # evaluation: each view of C1 against the truth
         S = state.static
@@ -471,7 +473,8 @@ class Loop:
         mesh = mesh_cloud(completed, self.config.mesher)
         if not self.perception.oracle:  # the network blurs a wall's two faces into one sheet; the true surface has both
             mesh, plates = as_plates(mesh, static.points, static.normals, completed, self.T_NS)
-            how = f"{how}; {plates}"
+            mesh, carving = carved(mesh, [self.c0, *state.opened_scans])
+            how = f"{how}; {plates}; {carving}"
         body = PartModel("body", None, static, completed, how, mesh, true_body)
         (self.out / "body").mkdir(exist_ok=True)
         body.save(self.out / "body")

@@ -19,6 +19,7 @@ from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from perception.meshing_net import UNDCNet
 from perception.sampling import spacing
+from perception.scanning import Scan
 
 MESHERS = ("undc", "poisson", "ball_pivoting", "alpha_shape")
 UNDC_WEIGHTS = MODELS_DIR / "meshing.pt"
@@ -70,6 +71,24 @@ def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: P
     if len(out.faces) == 0:
         raise InputError(f"{mesher} made no triangle from {len(points)} points")
     return out
+
+
+# m along a face's normal: a mesh face this far in front of every return about its cell of a view was seen through
+# (``carved``); two to three times the sensor's noise at the views' 2-3 m.
+FREE_MARGIN = 0.02
+
+
+def carved(mesh: trimesh.Trimesh, scans: list[Scan], margin: float = FREE_MARGIN) -> tuple[trimesh.Trimesh, str]:
+    """``mesh`` (the scans' frame) without the faces that a view of ``scans`` saw through at their centres, ``margin``
+    along their normals (``Scan.seen_through``): surfaces the completion put where a camera saw free space, as a back wall under a table's
+    drawers that its views saw the floor through. Says what it did."""
+    through = np.zeros(len(mesh.faces), bool)
+    for scan in scans:
+        through |= scan.seen_through(mesh.triangles_center, margin, mesh.face_normals)
+    if through.all():
+        raise InputError("every face of the mesh lies where the cameras saw free space")
+    share = mesh.area_faces[through].sum() / mesh.area
+    return mesh.submesh([np.flatnonzero(~through)], append=True), f"{share:.1%} of the area carved away (seen through by a camera)"
 
 
 def surface_samples(mesh: trimesh.Trimesh, n: int, seed: int = 0) -> np.ndarray:

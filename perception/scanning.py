@@ -38,6 +38,11 @@ HIDDEN_MARGIN = 0.02  # m behind C0's surface on the line of sight: hidden at re
 SLIT_PX = 3
 SLIT_DEPTH = 0.03  # m
 NEARER = 0.1  # m: a nearer front view that gains less than this is not worth another view (a drive, for the robot)
+# Camera pixels a side of a cell of a view's depth map (``View.depth``): 160 x 120 cells of the nearest return, which
+# keep the free space a scan saw (``Scan.seen_through``) in a twentieth of the full image's bytes. Each cell takes the
+# nearest return of its eight neighbours too, so that a point the noise put a cell outside an edge is not seen through.
+DEPTH_CELL = 4
+GRAZING_COS = np.cos(np.deg2rad(85.0))  # a face seen more obliquely takes the margin of one seen at 85 degrees
 
 
 @dc.dataclass
@@ -59,10 +64,39 @@ class Scan:
     first_look: Scan | None = None
     # The robot's own account: the planned viewpoints it found no collision-free way to, whose views the scan lacks.
     missed_views: list[str] = dc.field(default_factory=list)
+    # Each view's ``View.depth``, in camera_poses' order, and the cells' intrinsics (fx, fy, cx, cy): the free space
+    # the scan saw. None in scans saved before stop 59.
+    depth_maps: np.ndarray | None = None  # (V, h, w) float32
+    depth_K: np.ndarray | None = None  # (4,)
 
     def missed_note(self, name: str) -> str:
         """What a log says of the views the scan ``name`` lacks (``missed_views``; its callers ask only where there are some)."""
         return f"no collision-free way to {' or '.join(self.missed_views)}: {name} from the views the robot could take"
+
+    def seen_through(self, points: np.ndarray, margin: float, normals: np.ndarray | None = None) -> np.ndarray:
+        """Which ``points`` (world frame, as the scan's) a view of the scan saw through: its camera measured every
+        return about the point's cell at least ``margin`` beyond it along the ray, so nothing stood there. With the
+        points' ``normals`` the margin is taken along them: a face seen at a grazing angle lies a ray's length of
+        decimetres in front of the surface it stands a few millimetres off (a table's top seen from 1.1 m high)."""
+        through = np.zeros(len(points), bool)
+        if self.depth_maps is None:
+            return through
+        points = np.asarray(points, float)
+        fx, fy, cx, cy = self.depth_K
+        h, w = self.depth_maps.shape[1:]
+        for X_WC, depth in zip(self.camera_poses, self.depth_maps):
+            p_C = (points - X_WC[:3, 3]) @ X_WC[:3, :3]
+            z = np.maximum(p_C[:, 2], 1e-6)
+            u, v = np.floor(p_C[:, 0] / z * fx + cx), np.floor(p_C[:, 1] / z * fy + cy)
+            inside = (p_C[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+            beyond = np.zeros(len(points))
+            beyond[inside] = depth[v[inside].astype(int), u[inside].astype(int)]
+            slack = margin
+            if normals is not None:
+                cos = np.abs(np.einsum("ij,ij->i", p_C, np.asarray(normals, float) @ X_WC[:3, :3])) / np.linalg.norm(p_C, axis=1)
+                slack = margin / np.maximum(cos, GRAZING_COS)
+            through |= z < beyond - slack * z / np.linalg.norm(p_C, axis=1)  # the slack along the ray, in depth
+        return through
 
     @property
     def points_norm(self) -> np.ndarray:
@@ -80,7 +114,8 @@ class Scan:
         np.savez_compressed(out / "scan.npz", points=self.points, normals=self.normals, part_ids=self.part_ids,
                             interior=self.interior, camera_poses=self.camera_poses, T_NW=self.T_NW,
                             part_names=np.array(self.part_names), joint_names=np.array(list(self.joint_positions)),
-                            joint_positions=np.array(list(self.joint_positions.values()), float), view_errors_mm=self.view_errors_mm)
+                            joint_positions=np.array(list(self.joint_positions.values()), float), view_errors_mm=self.view_errors_mm,
+                            **({} if self.depth_maps is None else {"depth_maps": self.depth_maps, "depth_K": self.depth_K}))
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(self.points.astype(float)))
         pcd.normals = o3d.utility.Vector3dVector(self.normals.astype(float))
         pcd.colors = o3d.utility.Vector3dVector(part_colors(self.part_ids))
@@ -96,7 +131,8 @@ class Scan:
         look = path.parent / "first_look" / path.name
         return Scan(d["points"], d["normals"], d["part_ids"], d["interior"], d["camera_poses"], d["T_NW"],
                     [str(s) for s in d["part_names"]], dict(zip([str(s) for s in d["joint_names"]], d["joint_positions"].tolist())),
-                    d["view_errors_mm"] if "view_errors_mm" in d.files else np.zeros(0), Scan.load(look) if look.is_file() else None)
+                    d["view_errors_mm"] if "view_errors_mm" in d.files else np.zeros(0), Scan.load(look) if look.is_file() else None,
+                    depth_maps=d["depth_maps"] if "depth_maps" in d.files else None, depth_K=d["depth_K"] if "depth_K" in d.files else None)
 
 
 def normals_toward(points: np.ndarray, eye: np.ndarray, knn: int) -> np.ndarray:
@@ -144,6 +180,9 @@ class View:
     points: np.ndarray  # (M, 3) measured, in the frame the robot believes it is in
     part_ids: np.ndarray
     X_WC: np.ndarray
+    # What the camera measured along every ray, the floor's and the robot's pixels too, as the nearest return about
+    # each DEPTH_CELL-pixel cell (m along the camera's axis; inf: nothing within range; 0: nothing measured).
+    depth: np.ndarray | None = None
 
 
 class Scanner:
@@ -179,15 +218,23 @@ class Scanner:
         v, u = np.nonzero(valid)
         z = depth[v, u].astype(np.float64)
         clean = self._backproject(u, v, z, X_WC)
+        measured = np.where(depth > 0, depth, np.nan)  # 0: too near to measure
         if rng is not None and self.config.noise.enabled:
             noise = self.config.noise
             keep = rng.random(len(z)) >= noise.dropout
+            measured[v[~keep], u[~keep]] = np.nan
             u, v, z, clean = u[keep], v[keep], z[keep], clean[keep]
             z_noisy = z + rng.normal(0.0, 1.0, len(z)) * (noise.sigma0 + noise.k * z**2)
             noisy = self._backproject(u, v, z_noisy, X_WC)
+            # The other pixels' noise from a child generator: the points' draws, and every figure, stay as they were.
+            rest = rng.spawn(1)[0]
+            finite = np.isfinite(measured) & ~valid
+            measured[finite] += rest.normal(0.0, 1.0, int(finite.sum())) * (noise.sigma0 + noise.k * measured[finite] ** 2)
+            measured[finite & (rest.random(measured.shape) < noise.dropout)] = np.nan
+            measured[v, u] = z_noisy
         else:
             noisy = clean
-        return View(clean, noisy, part[v, u], X_WC)
+        return View(clean, noisy, part[v, u], X_WC, _cells(measured))
 
     def _backproject(self, u, v, z, X_WC) -> np.ndarray:
         (fx, cx), (fy, cy) = self._K
@@ -334,7 +381,14 @@ class Scanner:
         return Scan(points=pts[idx].astype(np.float32), normals=nrm[idx].astype(np.float32), part_ids=ids[idx].astype(np.int16),
                     interior=interior, camera_poses=np.stack([v.X_WC for v in views]), T_NW=np.asarray(self.world.gt.T_NW),
                     part_names=[p.name for p in self.world.gt.parts], joint_positions=self.world.joint_positions(context),
-                    view_errors_mm=np.array([view_error_mm(v) for v in views]))
+                    view_errors_mm=np.array([view_error_mm(v) for v in views]), **self._depth_maps(views))
+
+    def _depth_maps(self, views: list[View]) -> dict:
+        """The views' depth maps and their cells' intrinsics, as ``Scan`` keeps them; none where a view has none."""
+        if any(v.depth is None for v in views):
+            return {}
+        (fx, cx), (fy, cy) = self._K / DEPTH_CELL
+        return {"depth_maps": np.stack([v.depth for v in views]), "depth_K": np.array([fx, fy, cx, cy])}
 
     # --- ground-truth interior flags ------------------------------------------------------
     def dome_views(self) -> list[np.ndarray]:
@@ -407,6 +461,15 @@ def _through_slit(depth: np.ndarray) -> np.ndarray:
         near = [minimum_filter(depth, footprint=f, mode="constant", cval=np.inf) < far for f in (side, side[::-1, ::-1])]
         slit |= near[0] & near[1]
     return slit
+
+
+def _cells(depth: np.ndarray) -> np.ndarray:
+    """The nearest return of each DEPTH_CELL x DEPTH_CELL cell of a depth image and of its eight neighbours; 0 where
+    one of them measured nothing (NaN)."""
+    h, w = depth.shape[0] // DEPTH_CELL, depth.shape[1] // DEPTH_CELL
+    blocks = depth[:h * DEPTH_CELL, :w * DEPTH_CELL].reshape(h, DEPTH_CELL, w, DEPTH_CELL)
+    nearest = np.fmin.reduce(np.fmin.reduce(blocks, axis=3), axis=1)  # fmin: a NaN loses to any number
+    return minimum_filter(np.nan_to_num(nearest, nan=0.0, posinf=np.inf), size=3, mode="nearest").astype(np.float32)
 
 
 def _lookup(label: np.ndarray, table: dict[int, int]) -> np.ndarray:

@@ -9,8 +9,9 @@ from scipy.spatial import cKDTree
 
 from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer
-from perception.meshing import as_plates, mesh_cloud, surface_samples
+from perception.meshing import as_plates, carved, mesh_cloud, surface_samples
 from perception.meshing_net import Grid, UNDCConfig, UNDCNet, dual_contour, edge_band, targets, vertex_features
+from perception.scanning import Scan
 from perception.train_meshing import CloudNoise, MeshingTrainConfig, noisy_cloud, object_parts, thin_kept, train
 
 TEST_SEED = 5  # a held-out (test-split) object
@@ -152,3 +153,22 @@ def test_a_sheet_on_a_walls_inner_face_stays_there_where_the_wall_is_thinner():
     # Moved onto the thin part's outer face, the sheet had left the inner face 0.02 away (95th percentile).
     assert np.quantile(samples.query(inner)[0], 0.95) < 0.004, how
     assert np.quantile(samples.query(inner + [0.02, 0, 0])[0], 0.95) < 0.005, how  # the copy on the outer face
+
+
+def test_faces_a_camera_saw_through_are_carved_away_and_nothing_it_could_not_see():
+    # One camera at the origin looking along +z (Drake's camera frame) at a wall 2 m off; its left half measured nothing.
+    depth = np.full((120, 160), 2.0, np.float32)
+    depth[:, :40] = np.nan
+    scan = Scan(np.zeros((1, 3), np.float32), np.zeros((1, 3), np.float32), np.zeros(1, np.int16), np.zeros(1, bool),
+                np.eye(4)[None], np.eye(4), ["body"], {}, depth_maps=depth[None], depth_K=np.array([145.0, 145.0, 80.0, 60.0]))
+
+    def sheet(z, x0):  # a 20 cm square facing the camera
+        return trimesh.Trimesh([[x0, -0.1, z], [x0 + 0.2, -0.1, z], [x0 + 0.2, 0.1, z], [x0, 0.1, z]], [[0, 1, 2], [0, 2, 3]])
+
+    invented, on_wall, behind, unseen = sheet(1.0, -0.1), sheet(1.99, -0.1), sheet(2.5, -0.1), sheet(1.0, -0.5)
+    out, how = carved(trimesh.util.concatenate([invented, on_wall, behind, unseen]), [scan])
+    kept = {(round(z, 2), round(x, 1)) for x, _, z in out.triangles_center.round(2)}
+    assert kept == {(1.99, 0.0), (2.5, 0.0), (1.0, -0.4)}  # within the margin, behind the wall, where nothing was measured
+    assert "25.0% of the area" in how
+    with pytest.raises(InputError, match="free space"):
+        carved(invented, [scan])

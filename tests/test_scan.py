@@ -104,6 +104,7 @@ def test_scan_round_trips_through_npz(scanner_of, tmp_path):
     np.testing.assert_array_equal(back.interior, scan.interior)
     assert back.part_names == scan.part_names and back.joint_positions == pytest.approx(scan.joint_positions)
     np.testing.assert_array_equal(back.view_errors_mm, scan.view_errors_mm)
+    np.testing.assert_array_equal(back.depth_maps, scan.depth_maps)
     assert (tmp_path / "scan.ply").stat().st_size > 8192 * 12
     pn = back.points_norm
     assert pn.min() > -0.6 and pn.max() < 1.6
@@ -159,6 +160,20 @@ def test_what_an_opening_revealed_is_hidden_at_rest(scanner_of):
     assert hidden[~c1.interior & ~door].mean() < 0.15  # the front frame, sides and top C0 saw (0.04)
     assert not hidden[door].any()  # the door swung open stands in front of what C0 saw
     assert scanner.hidden_at_rest(c0.points, c0).mean() < 0.03  # faces behind a handle (0.01)
+
+
+def test_a_scan_sees_through_the_space_in_front_of_what_it_measured_and_not_behind_it(scanner_of):
+    # The free space a scan keeps (``Scan.seen_through``), from every ray's measured depth, noise and dropout included.
+    scan, _ = scan_with(scanner_of("table", 0), {})
+    assert scan.depth_maps.shape == (3, 120, 160)
+    eye = scan.camera_poses[0][:3, 3]
+    front = scan.points[np.einsum("ij,ij->i", scan.normals, eye - scan.points) > 0.5 * np.linalg.norm(eye - scan.points, axis=1)]
+    toward = (eye - front) / np.linalg.norm(eye - front, axis=1, keepdims=True)
+    assert scan.seen_through(scan.points, 0.02, scan.normals).mean() < 0.01  # what it measured stood there (0.001)
+    assert scan.seen_through(front + 0.1 * toward, 0.02).mean() > 0.9  # 10 cm nearer the front camera: free (0.96)
+    assert scan.seen_through(front - 0.05 * toward, 0.02).mean() < 0.05  # behind the face it saw: unknown (0.008)
+    under_top = np.array([*(scan.points.min(0)[:2] + scan.points.max(0)[:2]) / 2, 0.1])  # between the legs, 10 cm up
+    assert scan.seen_through(under_top[None], 0.02)[0]
 
 
 def test_a_fridges_inner_side_walls_seen_through_its_door_are_hidden_at_rest(scanner_of):
