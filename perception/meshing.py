@@ -73,7 +73,7 @@ def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: P
     return out
 
 
-# m along a face's normal: a mesh face this far in front of every return about its cell of a view was seen through
+# m along a face's normal: a mesh face this far in front of every return of its cell of a view was seen through
 # (``carved``); two to three times the sensor's noise at the views' 2-3 m.
 FREE_MARGIN = 0.02
 

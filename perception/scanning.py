@@ -39,10 +39,13 @@ SLIT_PX = 3
 SLIT_DEPTH = 0.03  # m
 NEARER = 0.1  # m: a nearer front view that gains less than this is not worth another view (a drive, for the robot)
 # Camera pixels a side of a cell of a view's depth map (``View.depth``): 160 x 120 cells of the nearest return, which
-# keep the free space a scan saw (``Scan.seen_through``) in a twentieth of the full image's bytes. Each cell takes the
-# nearest return of its eight neighbours too, so that a point the noise put a cell outside an edge is not seen through.
+# keep the free space a scan saw (``Scan.seen_through``) in a twentieth of the full image's bytes. A cell with no return
+# within range takes the nearest of its eight neighbours', so that a point the noise put a cell outside the object's
+# outline is not seen through (0.5 % of a table's rest scan's own points, against 5.9 % without); a cell with a return
+# keeps its own, so that a cavity seen through an opening is carved at the cell's size (a neighbours' minimum everywhere
+# left 0.3 % of a dishwasher's invented interior to carve, against 6.1 %).
 DEPTH_CELL = 4
-GRAZING_COS = np.cos(np.deg2rad(85.0))  # a face seen more obliquely takes the margin of one seen at 85 degrees
+GRAZING_COS = np.cos(np.deg2rad(85.0))  # a face seen more obliquely takes the slack of one seen at 85 degrees
 
 
 @dc.dataclass
@@ -75,7 +78,7 @@ class Scan:
 
     def seen_through(self, points: np.ndarray, margin: float, normals: np.ndarray | None = None) -> np.ndarray:
         """Which ``points`` (world frame, as the scan's) a view of the scan saw through: its camera measured every
-        return about the point's cell at least ``margin`` beyond it along the ray, so nothing stood there. With the
+        return of the point's cell at least ``margin`` beyond it along the ray, so nothing stood there. With the
         points' ``normals`` the margin is taken along them: a face seen at a grazing angle lies a ray's length of
         decimetres in front of the surface it stands a few millimetres off (a table's top seen from 1.1 m high)."""
         through = np.zeros(len(points), bool)
@@ -180,8 +183,8 @@ class View:
     points: np.ndarray  # (M, 3) measured, in the frame the robot believes it is in
     part_ids: np.ndarray
     X_WC: np.ndarray
-    # What the camera measured along every ray, the floor's and the robot's pixels too, as the nearest return about
-    # each DEPTH_CELL-pixel cell (m along the camera's axis; inf: nothing within range; 0: nothing measured).
+    # What the camera measured along every ray, the floor's and the robot's pixels too, as the nearest return of each
+    # DEPTH_CELL-pixel cell (m along the camera's axis; inf: nothing within range about it; 0: nothing measured).
     depth: np.ndarray | None = None
 
 
@@ -266,7 +269,7 @@ class Scanner:
             k0, z0 = pixels(c0.points)
             ray = c0.points - X_WC[:3, 3]
             cos = np.abs(np.einsum("ij,ij->i", ray, c0.normals)) / np.linalg.norm(ray, axis=1)
-            slack = margin + z0 / fx * np.tan(np.arccos(np.clip(cos, np.cos(np.deg2rad(85.0)), 1.0)))
+            slack = margin + z0 / fx * np.tan(np.arccos(np.clip(cos, GRAZING_COS, 1.0)))
             nearest, allowed = np.full(w * h, np.inf), np.zeros(w * h)
             order = np.argsort(-z0)  # the nearest point of a cell is written last
             order = order[k0[order] >= 0]
@@ -464,12 +467,13 @@ def _through_slit(depth: np.ndarray) -> np.ndarray:
 
 
 def _cells(depth: np.ndarray) -> np.ndarray:
-    """The nearest return of each DEPTH_CELL x DEPTH_CELL cell of a depth image and of its eight neighbours; 0 where
-    one of them measured nothing (NaN)."""
+    """The nearest return of each DEPTH_CELL x DEPTH_CELL cell of a depth image, 0 where it measured nothing (NaN);
+    a cell with nothing within range (inf) takes its eight neighbours' nearest."""
     h, w = depth.shape[0] // DEPTH_CELL, depth.shape[1] // DEPTH_CELL
     blocks = depth[:h * DEPTH_CELL, :w * DEPTH_CELL].reshape(h, DEPTH_CELL, w, DEPTH_CELL)
     nearest = np.fmin.reduce(np.fmin.reduce(blocks, axis=3), axis=1)  # fmin: a NaN loses to any number
-    return minimum_filter(np.nan_to_num(nearest, nan=0.0, posinf=np.inf), size=3, mode="nearest").astype(np.float32)
+    nearest = np.nan_to_num(nearest, nan=0.0, posinf=np.inf)
+    return np.where(np.isinf(nearest), minimum_filter(nearest, size=3, mode="nearest"), nearest).astype(np.float32)
 
 
 def _lookup(label: np.ndarray, table: dict[int, int]) -> np.ndarray:
