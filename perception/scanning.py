@@ -42,8 +42,8 @@ NEARER = 0.1  # m: a nearer front view that gains less than this is not worth an
 # keep the free space a scan saw (``Scan.seen_through``) in a twentieth of the full image's bytes. A cell with no return
 # within range takes the nearest of its eight neighbours', so that a point the noise put a cell outside the object's
 # outline is not seen through (0.5 % of a table's rest scan's own points, against 5.9 % without); a cell with a return
-# keeps its own, so that a cavity seen through an opening is carved at the cell's size (a neighbours' minimum everywhere
-# left 0.3 % of a dishwasher's invented interior to carve, against 6.1 %).
+# keeps its own, so that a cavity seen through an opening is carved at the cell's size (with the neighbours' nearest in
+# every cell, 0.0 % of dishwasher 0's body was carved in the loop, against 5.9 %: README, Stop 59).
 DEPTH_CELL = 4
 GRAZING_COS = np.cos(np.deg2rad(85.0))  # a face seen more obliquely takes the slack of one seen at 85 degrees
 
