@@ -80,8 +80,8 @@ FREE_MARGIN = 0.02
 
 def carved(mesh: trimesh.Trimesh, scans: list[Scan], margin: float = FREE_MARGIN) -> tuple[trimesh.Trimesh, str]:
     """``mesh`` (the scans' frame) without the faces that a view of ``scans`` saw through at their centres, ``margin``
-    along their normals (``Scan.seen_through``): surfaces the completion put where a camera saw free space, as a back wall under a table's
-    drawers that its views saw the floor through. Says what it did."""
+    along their normals (``Scan.seen_through``): surfaces the completion put where a camera saw free space, as sheets
+    under a table's drawers that its views saw past, into nothing within range. Says what it did."""
     through = np.zeros(len(mesh.faces), bool)
     for scan in scans:
         through |= scan.seen_through(mesh.triangles_center, margin, mesh.face_normals)

@@ -183,8 +183,9 @@ class View:
     points: np.ndarray  # (M, 3) measured, in the frame the robot believes it is in
     part_ids: np.ndarray
     X_WC: np.ndarray
-    # What the camera measured along every ray, the floor's and the robot's pixels too, as the nearest return of each
-    # DEPTH_CELL-pixel cell (m along the camera's axis; inf: nothing within range about it; 0: nothing measured).
+    # What the camera measured along every ray, the robot's pixels and the empty ones too, as the nearest return of each
+    # DEPTH_CELL-pixel cell (m along the camera's axis; inf: nothing within range in it nor its neighbours; 0: nothing
+    # measured, the pixels dropped or too near).
     depth: np.ndarray | None = None
 
 

@@ -509,7 +509,10 @@ class Executive:
         for q in self.retreat[::-1]:
             if not self.move_to(q):
                 return "no way back behind the part"
-        return self.reach_from(q_back, point, approach, c_ref, fold=False)
+        why = self.reach_from(q_back, point, approach, c_ref, fold=False)
+        if why is not None:  # the arm as it was met something on the way in: drive in folded and reach, as a first approach does
+            why = self.reach_from(q_back, point, approach, c_ref)
+        return why
 
     def _comparable(self, points: np.ndarray, normals: np.ndarray | None, c0: Scan,
                     moved: MovedPart | None) -> np.ndarray:

@@ -198,8 +198,11 @@ def test_the_oracle_opens_a_door_again_for_the_drawer_behind_it_and_closes_both(
     report = reconstruct(ObjectSource(category="storage", seed=0, variant="nested"), tmp_path / "run", oracle=True,
                          config=ReconstructConfig(replay=False), quiet=True)
     assert report["n_parts_true"] == report["n_parts_found"] == 2 and report["parts_behind_left"] == []
-    door, drawer = report["iterations"]
+    door, *retried, drawer = report["iterations"]
     assert door["opened_part"] == "door_0" and "opened_for" not in door
+    # A pull whose cup finds no seal is tried again from another point: on stop 59's machine the door's reopening for
+    # the drawer missed once ("no seal"), as it had not on stop 58's, and the next point opened it.
+    assert len(retried) <= 2 and all(r["result"].startswith("failed") and r["opened_part"] is None for r in retried)
     # The drawer's pull came from the scan with the door open, the door pulled open for it first and both pushed back.
     assert drawer["opened_part"] == "inner_drawer_0" and drawer["result"] == "reconstructed" and drawer["opened_fraction"] > 0.5
     assert drawer["opened_for"]["attached_to"] == "door_0" and drawer["action"]["attached_to"] == "inner_drawer_0"
