@@ -505,12 +505,14 @@ class Executive:
         """Come back to ``q_back`` (where the cup let go of an opened part) the way ``rescan_object``
         left it, in reverse: out in front, BACK_OFF behind the part with the arm folded, unfold there,
         and drive straight in with the arm as it was, so that the arm never sweeps through the open
-        part the planner does not know of."""
+        part the planner does not know of. Where that falls short, drive in with the arm folded and reach
+        from there, as a first approach does: under a bottom-hinged door let go of, the arm as it was stopped
+        15-20 cm short (README, Stop 59)."""
         for q in self.retreat[::-1]:
             if not self.move_to(q):
                 return "no way back behind the part"
         why = self.reach_from(q_back, point, approach, c_ref, fold=False)
-        if why is not None:  # the arm as it was met something on the way in: drive in folded and reach, as a first approach does
+        if why is not None:
             why = self.reach_from(q_back, point, approach, c_ref)
         return why
 
