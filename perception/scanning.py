@@ -39,7 +39,7 @@ SLIT_PX = 3
 SLIT_DEPTH = 0.03  # m
 NEARER = 0.1  # m: a nearer front view that gains less than this is not worth another view (a drive, for the robot)
 # Camera pixels a side of a cell of a view's depth map (``View.depth``): 160 x 120 cells of the nearest return, which
-# keep the free space a scan saw (``Scan.seen_through``) in a twentieth of the full image's bytes. A cell with no return
+# keep the free space a scan saw (``Scan.seen_through``) in a sixteenth of the full image's bytes. A cell with no return
 # within range takes the nearest of its eight neighbours', so that a point the noise put a cell outside the object's
 # outline is not seen through (0.5 % of a table's rest scan's own points, against 5.9 % without); a cell with a return
 # keeps its own, so that a cavity seen through an opening is carved at the cell's size (with the neighbours' nearest in
@@ -94,11 +94,12 @@ class Scan:
             inside = (p_C[:, 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)
             beyond = np.zeros(len(points))
             beyond[inside] = depth[v[inside].astype(int), u[inside].astype(int)]
+            ray = np.linalg.norm(p_C, axis=1)
             slack = margin
             if normals is not None:
-                cos = np.abs(np.einsum("ij,ij->i", p_C, np.asarray(normals, float) @ X_WC[:3, :3])) / np.linalg.norm(p_C, axis=1)
+                cos = np.abs(np.einsum("ij,ij->i", p_C, np.asarray(normals, float) @ X_WC[:3, :3])) / ray
                 slack = margin / np.maximum(cos, GRAZING_COS)
-            through |= z < beyond - slack * z / np.linalg.norm(p_C, axis=1)  # the slack along the ray, in depth
+            through |= z < beyond - slack * z / ray  # the slack along the ray, in depth
         return through
 
     @property
