@@ -71,7 +71,7 @@ class ScanConfig:
     look_in_depth: float = 0.15  # m below the object's top, where the view aims
     view_margin: float = 1.35  # the front and side views' distance: the estimated box fills 1/margin of the view
     # The front view taken as near as view_margin allows, after a first look from where the robot stands (the
-    # interaction network still takes the look's scan). Off: on the full bench it lost more than it gained (README, stop 39).
+    # interaction network still takes the look's scan). Off: on the full bench it lost more than it gained (benchmarks/HISTORY.md, stop 39).
     near_front_view: bool = False
     normal_knn: int = 24
     n_points: int = 8192  # fixed count after farthest-point sampling

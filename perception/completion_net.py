@@ -31,18 +31,18 @@ THIN = 1e-2  # second/largest below this: a line
 SLAB = 0.01  # normalised units; the thickness given to a flat cloud
 # The static body (M = 0) is completed from this many FPS draws of its input, the outputs together: one output's
 # 4,096 points over its outer and inner faces lie a median 0.02-0.03 apart, more than the mesher's cell (bench_full39's
-# 14 bodies re-completed: the body's interior coverage 0.70 -> 0.74, its E_recon CD 2.00 -> 1.98; README, stop 38).
+# 14 bodies re-completed: the body's interior coverage 0.70 -> 0.74, its E_recon CD 2.00 -> 1.98; benchmarks/HISTORY.md, stop 38).
 BODY_DRAWS = 4
 # No camera sees a body's underside, and the network blurs its bottom plate over both faces, 0.01-0.03 above
 # the support: a copy of the completed body's points within SUPPORT_BAND of its support (the plane at the
 # SUPPORT_PERCENTILE of its scanned heights: the floor, or a microwave's counter) is laid on that plane. On
 # bench_full46's 14 bodies re-meshed: the bodies' interior coverage 0.73 -> 0.77 at an equal E_recon (bands of
-# 0.02 and 0.04 no better; the 1st and 2nd percentiles, which lie above the floor, worse; README, stop 41).
+# 0.02 and 0.04 no better; the 1st and 2nd percentiles, which lie above the floor, worse; benchmarks/HISTORY.md, stop 41).
 SUPPORT_BAND, SUPPORT_PERCENTILE = 0.03, 0.1
 # A moving part's network point lying this many of the completion's own spacings behind the nearest scanned point
 # of each of two opposite faces (within MATERIAL_REACH spacings) is inside the part's material: the network fills a
 # door's 2-3 cm between its scanned outer and inner faces (bench_full30's clouds), and UNDC then keeps one face or the
-# other. On those clouds 0.75 beat 0.5, 1.0 and 1.5 (README, Measured figures, stop 31); the body gained nothing.
+# other. On those clouds 0.75 beat 0.5, 1.0 and 1.5 (benchmarks/HISTORY.md, stop 31); the body gained nothing.
 MATERIAL_DEPTH, MATERIAL_REACH = 0.75, 4.0
 FACING = 0.5  # cosine above which two scanned normals face the same way; below its negative, opposite ways (a panel's two faces)
 

@@ -28,7 +28,7 @@ NORMAL_KNN = 20
 POISSON_DEPTH = 8  # a 256^3 octree over the part: finer than the completion's point spacing
 POISSON_TRIM = 0.05  # share of lowest-density vertices removed (Poisson closes open parts with a balloon)
 # UNDC's grid for a panel (a door, a lid: a revolute part), finer than its default 56 cells: a thin door's two faces,
-# 2-3 cm apart, then fall in separate cells. Re-meshing bench_full40's clouds (README, stop 39), a microwave door's
+# 2-3 cm apart, then fall in separate cells. Re-meshing bench_full40's clouds (benchmarks/HISTORY.md, stop 39), a microwave door's
 # inner face went from 0.30 covered to 0.93 and the mean interior coverage from 0.764 to 0.807 at an equal E_recon;
 # the drawers, boxes whose faces stand far apart, lost coverage on finer grids (0.98 -> 0.90 at 72) and keep 56.
 PANEL_RESOLUTION = 72

@@ -43,7 +43,7 @@ NEARER = 0.1  # m: a nearer front view that gains less than this is not worth an
 # within range takes the nearest of its eight neighbours', so that a point the noise put a cell outside the object's
 # outline is not seen through (0.5 % of a table's rest scan's own points, against 5.9 % without); a cell with a return
 # keeps its own, so that a cavity seen through an opening is carved at the cell's size (with the neighbours' nearest in
-# every cell, 0.0 % of dishwasher 0's body was carved in the loop, against 5.9 %: README, Stop 59).
+# every cell, 0.0 % of dishwasher 0's body was carved in the loop, against 5.9 %: benchmarks/HISTORY.md, stop 59).
 DEPTH_CELL = 4
 GRAZING_COS = np.cos(np.deg2rad(85.0))  # a face seen more obliquely takes the slack of one seen at 85 degrees
 
@@ -110,7 +110,7 @@ class Scan:
     def for_interaction(self) -> Scan:
         """What the interaction network takes: the first look's scan where a nearer front view replaced it. The
         network learned on scans from where the robot starts; on the nearer one it pulled a microwave's control
-        panel seven times (README, stop 38). The reconstruction takes this scan itself."""
+        panel seven times (benchmarks/HISTORY.md, stop 38). The reconstruction takes this scan itself."""
         return self if self.first_look is None else self.first_look
 
     def save(self, out: Path) -> None:

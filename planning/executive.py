@@ -507,7 +507,7 @@ class Executive:
         and drive straight in with the arm as it was, so that the arm never sweeps through the open
         part the planner does not know of. Where that falls short, drive in with the arm folded and reach
         from there, as a first approach does: under a bottom-hinged door let go of, the arm as it was stopped
-        15-20 cm short (README, Stop 59)."""
+        15-20 cm short (benchmarks/HISTORY.md, stop 59)."""
         for q in self.retreat[::-1]:
             if not self.move_to(q):
                 return "no way back behind the part"
