@@ -28,7 +28,7 @@ from perception.cloud_update import (FITTINGS_REACH, Cloud, door_fittings, label
 from perception.completion_net import CompletionNet
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
-from perception.meshing import DEFAULT_MESHER, as_plates, carved, mesh_cloud
+from perception.meshing import DEFAULT_MESHER, as_plates, carved, mesh_cloud, with_measured
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan
 from perception.segmentation_data import END_CLASSES, MOVING, START_CLASSES, STATIC, motion_vector, pair_labels
@@ -401,10 +401,13 @@ class Loop:
         self.clock("completion", t0)
         t0 = time.perf_counter()
         self.say(f"iter {k} | meshing | {name} ({self.config.mesher})")
-        mesh = mesh_cloud(completed, self.config.mesher, panel=motion.type == "revolute")
-        if not self.perception.oracle:  # as the body's walls: P0 saw a panel's outer face, P1 moved back its inner one
-            mesh, plates = as_plates(mesh, merged.points, merged.normals, completed, self.T_NS)
-            how = f"{how}; {plates}"
+        if self.perception.oracle:  # the true surface already
+            mesh = mesh_cloud(completed, self.config.mesher, panel=motion.type == "revolute")
+        else:  # as the body's walls: P0 saw a panel's outer face, P1 moved back its inner one
+            cloud = with_measured(completed, merged.points)
+            mesh, plates = as_plates(mesh_cloud(cloud, self.config.mesher, panel=motion.type == "revolute"),
+                                     merged.points, merged.normals, cloud, self.T_NS)
+            how = f"{how}; meshed with its {len(merged)} measured points; {plates}"
         self.clock("meshing", t0)
         model = PartModel(name, motion, merged, completed, how, mesh, part if part >= 0 else None)
         model.save(iter_dir)

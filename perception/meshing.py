@@ -73,6 +73,14 @@ def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: P
     return out
 
 
+def with_measured(completed: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """A moving part's mesher input: its completed cloud with its own measured points beside it. The completion's
+    4,096 points over a whole part leave out what is small and measured (a fridge door's handle: 283 scanned points,
+    4 completed). Offline on bench_full77's 17 network parts, E_recon CD (16 draws) 0.436 -> 0.423; the static body,
+    completed from four draws, gained nothing (14 bodies, 1.778 -> 1.773), so it is meshed from its completion alone."""
+    return np.concatenate([completed, measured])
+
+
 # m along a face's normal: a mesh face this far in front of every return of its cell of a view was seen through
 # (``carved``); two to three times the sensor's noise at the views' 2-3 m.
 FREE_MARGIN = 0.02

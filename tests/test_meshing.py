@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer
-from perception.meshing import as_plates, carved, mesh_cloud, surface_samples
+from perception.meshing import as_plates, carved, mesh_cloud, surface_samples, with_measured
 from perception.meshing_net import Grid, UNDCConfig, UNDCNet, dual_contour, edge_band, targets, vertex_features
 from perception.scanning import Scan
 from perception.train_meshing import CloudNoise, MeshingTrainConfig, noisy_cloud, object_parts, thin_kept, train
@@ -58,6 +58,16 @@ def test_shipped_undc_meshes_a_completion_like_cloud():
     assert chamfer(surface_samples(mesh, 2048), _truth(door)) < 3 * _floor(door)
     # Handles are the weak spot of every mesher on noisy clouds; UNDC keeps the most of this one.
     assert thin_kept(mesh, door.handle) > max(0.3, thin_kept(mesh_cloud(cloud, "ball_pivoting"), door.handle))
+
+
+def test_a_part_meshed_with_its_measured_points_keeps_the_handle_its_completion_left_out():
+    door = _door()
+    rng = np.random.default_rng(0)
+    cloud = noisy_cloud(door.mesh, CloudNoise(), UNDCConfig().resolution, rng)
+    completed = cloud[cKDTree(door.handle).query(cloud)[0] > 0.02]  # a completion that lost the handle
+    measured = door.handle + rng.normal(0.0, 0.002, door.handle.shape)  # the scans saw it
+    assert thin_kept(mesh_cloud(completed, panel=True), door.handle) < 0.2  # 0.05
+    assert thin_kept(mesh_cloud(with_measured(completed, measured), panel=True), door.handle) > 0.5  # 0.60
 
 
 def test_undc_without_weights_names_the_command(tmp_path):
