@@ -2,10 +2,11 @@
 
 The loop's meshes feed nothing the robot decides, so the clouds each network run saved
 (`iter_K/part_N.npz`, `body/body.npz`: merged and completed) are all a meshing change needs:
-minutes instead of a bench's hour. The meshes are made as the loop makes them: a part's from its completion with its
-measured points (`with_measured`), the body's from its completion, the walls of both as plates (`as_plates`, from
-each one's scanned cloud). Prints E_recon CD (x1e3), EMD (x1e2) and interior coverage per run and their means for
-every mesher asked, beside the run's own report and the paper's figures.
+minutes instead of a bench's hour. The meshes are made as the loop makes them: a part's from its completion with the
+measured points it left out (`with_measured`), the body's from its completion, the walls of both as plates (`as_plates`, from
+each one's scanned cloud), and the body carved by the free space its run's scans saw (`carved`). Prints E_recon CD
+(x1e3), EMD (x1e2) and interior coverage per run and their means for every mesher asked, beside the run's own report
+and the paper's figures.
 Run:
     .venv/bin/python benchmarks/bench_remesh.py runs/bench_full30 [--mesher undc ball_pivoting]
 """
@@ -23,7 +24,7 @@ from drake_recon.errors import InputError
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.reconstruct_job import run_truth
 from perception.interaction_data import scan_frame
-from perception.meshing import DEFAULT_MESHER, MESHERS, as_plates, mesh_cloud, with_measured
+from perception.meshing import DEFAULT_MESHER, MESHERS, as_plates, carved, mesh_cloud, with_measured
 from perception.scanning import Scan
 
 SURFACE = ("E_recon_cd", "E_recon_emd")  # a mean over the body and the parts
@@ -44,7 +45,9 @@ def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, dict, in
 def score(run: Path, report: dict, meshers: list[str]) -> dict:
     truth = run_truth(run)
     items = clouds(run, truth.gt, report)
-    T_NS = scan_frame(Scan.load(run / "c0" / "scan.npz").points)  # the loop's normalisation, from its own C0
+    c0 = Scan.load(run / "c0" / "scan.npz")
+    T_NS = scan_frame(c0.points)  # the loop's normalisation, from its own C0
+    seen_by = [c0, *(Scan.load(f) for f in sorted(run.glob("iter_*/scan.npz")))]  # the free space that carves the body
     out = {}
     for mesher in meshers:
         meshes, errors = [], []
@@ -55,7 +58,8 @@ def score(run: Path, report: dict, meshers: list[str]) -> dict:
                 mesh = mesh_cloud(cloud, mesher, panel=panel)
             except InputError:  # that mesher made nothing of this cloud: it scores as missing
                 continue
-            meshes.append(as_plates(mesh, saved["partial_points"], saved["partial_normals"], cloud, T_NS)[0])
+            mesh = as_plates(mesh, saved["partial_points"], saved["partial_normals"], cloud, T_NS)[0]
+            meshes.append(carved(mesh, seen_by)[0] if name == "body" else mesh)
             errors.append(truth.surface_errors(part, None, meshes[-1]))
         out[mesher] = {f: float(np.mean([e[f] for e in errors])) if errors else float("nan") for f in SURFACE}
         out[mesher] |= {"interior_coverage": truth.interior_coverage(meshes), "parts_meshed": f"{len(meshes)}/{len(items)}"}

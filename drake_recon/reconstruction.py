@@ -407,7 +407,7 @@ class Loop:
             cloud = with_measured(completed, merged.points)
             mesh, plates = as_plates(mesh_cloud(cloud, self.config.mesher, panel=motion.type == "revolute"),
                                      merged.points, merged.normals, cloud, self.T_NS)
-            how = f"{how}; meshed with its {len(merged)} measured points; {plates}"
+            how = f"{how}; meshed with {len(cloud) - len(completed)} measured points it left out; {plates}"
         self.clock("meshing", t0)
         model = PartModel(name, motion, merged, completed, how, mesh, part if part >= 0 else None)
         model.save(iter_dir)

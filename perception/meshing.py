@@ -74,11 +74,15 @@ def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: P
 
 
 def with_measured(completed: np.ndarray, measured: np.ndarray) -> np.ndarray:
-    """A moving part's mesher input: its completed cloud with its own measured points beside it. The completion's
-    4,096 points over a whole part leave out what is small and measured (a fridge door's handle: 283 scanned points,
-    4 completed). Offline on bench_full77's 17 network parts, E_recon CD (16 draws) 0.436 -> 0.423; the static body,
-    completed from four draws, gained nothing (14 bodies, 1.778 -> 1.773), so it is meshed from its completion alone."""
-    return np.concatenate([completed, measured])
+    """A moving part's mesher input: its completed cloud with the measured points it left out, those farther than its
+    own spacing from every completed point. The completion's 4,096 points over a whole part miss what is small (a
+    fridge door's handle: 283 scanned points, 4 completed). Offline on bench_full77's 17 network parts (CD 8 draws,
+    EMD 2, the part's own interior coverage): 0.436 / 2.80 / 0.938 as completed, 0.424 / 2.71 / 0.941 with these
+    points, 0.422 / 2.83 / 0.933 with every measured point (doors lost coverage; in the loop, runs/bench_full80,
+    interior coverage 0.922 -> 0.919). The static body, completed from four draws, gained nothing (14 bodies, E_recon
+    CD 1.778 -> 1.779) and is meshed from its completion alone."""
+    lost = cKDTree(completed).query(measured)[0] > spacing(completed)
+    return np.concatenate([completed, measured[lost]])
 
 
 # m along a face's normal: a mesh face this far in front of every return of its cell of a view was seen through
