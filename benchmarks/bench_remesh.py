@@ -31,14 +31,14 @@ SURFACE = ("E_recon_cd", "E_recon_emd")  # a mean over the body and the parts
 FIGURES = (*SURFACE, "interior_coverage")
 
 
-def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, dict, int, bool]]:
-    """(name, saved clouds: scanned ``partial_*`` and ``completed``, world frame, true part, a panel: revolute) of the
-    body (its ``body.npz``) and every reconstructed part."""
+def clouds(run: Path, gt: GroundTruth, report: dict) -> list[tuple[str, dict, int, str]]:
+    """(name, saved clouds: scanned ``partial_*`` and ``completed``, world frame, true part, ``mesh_cloud``'s kind) of
+    the body (its ``body.npz``) and every reconstructed part."""
     names = [p.name for p in gt.parts]
-    out = [("body", np.load(run / "body" / "body.npz"), gt.body_index, False)]
+    out = [("body", np.load(run / "body" / "body.npz"), gt.body_index, "body")]
     for part in report["parts"]:
         out.append((part["name"], np.load(saved_part(run, part["name"], ".npz")), names.index(part["true_part"]),
-                    part["fitted"]["type"] == "revolute"))
+                    "panel" if part["fitted"]["type"] == "revolute" else "part"))
     return out
 
 
@@ -51,15 +51,15 @@ def score(run: Path, report: dict, meshers: list[str]) -> dict:
     out = {}
     for mesher in meshers:
         meshes, errors = [], []
-        for k, (name, saved, part, panel) in enumerate(items):
+        for k, (name, saved, part, kind) in enumerate(items):
             truth.rng = np.random.default_rng(k)  # the same truth draws for every mesher
-            cloud = saved["completed"] if name == "body" else with_measured(saved["completed"], saved["partial_points"])
+            cloud = saved["completed"] if kind == "body" else with_measured(saved["completed"], saved["partial_points"])
             try:
-                mesh = mesh_cloud(cloud, mesher, panel=panel)
+                mesh = mesh_cloud(cloud, mesher, kind=kind)
             except InputError:  # that mesher made nothing of this cloud: it scores as missing
                 continue
             mesh = as_plates(mesh, saved["partial_points"], saved["partial_normals"], cloud, T_NS)[0]
-            meshes.append(carved(mesh, seen_by)[0] if name == "body" else mesh)
+            meshes.append(carved(mesh, seen_by)[0] if kind == "body" else mesh)
             errors.append(truth.surface_errors(part, None, meshes[-1]))
         out[mesher] = {f: float(np.mean([e[f] for e in errors])) if errors else float("nan") for f in SURFACE}
         out[mesher] |= {"interior_coverage": truth.interior_coverage(meshes), "parts_meshed": f"{len(meshes)}/{len(items)}"}

@@ -450,7 +450,7 @@ def bench_meshing(split: str, per_category: int, work: Path, out: Path) -> tuple
                                                     unit="part", file=sys.stderr)):
             t0 = time.perf_counter()
             try:
-                mesh = mesh_cloud(c, mesher, panel=bool(s.motion[0]))  # M's first entry: revolute
+                mesh = mesh_cloud(c, mesher, kind="panel" if s.motion[0] else "part" if s.motion.any() else "body")  # M[0]: revolute
                 mesh_s = time.perf_counter() - t0
                 pts = surface_samples(mesh, 2048, seed=k)
                 row = {"category": s.category, "part": s.part, "E_recon_cd": chamfer(pts, gt) * 1e3, "E_recon_emd": emd(pts, gt) * 1e2,

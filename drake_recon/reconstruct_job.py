@@ -159,7 +159,7 @@ def exterior_only(run: Path) -> dict:
     completed_n, how = complete_part(CompletionNet.load(ModelFiles().completion), c0.points @ T_NS[:3, :3].T + T_NS[:3, 3],
                                      np.zeros(7, np.float32), np.random.default_rng(0))
     completed = completed_n @ Ti[:3, :3].T + Ti[:3, 3]
-    mesh, plates = as_plates(mesh_cloud(completed), c0.points, c0.normals, completed, T_NS)
+    mesh, plates = as_plates(mesh_cloud(completed, kind="body"), c0.points, c0.normals, completed, T_NS)
     return truth.coverage_figures([mesh]) | {"completion": f"{how}; {plates}"}
 
 

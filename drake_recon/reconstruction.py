@@ -401,11 +401,12 @@ class Loop:
         self.clock("completion", t0)
         t0 = time.perf_counter()
         self.say(f"iter {k} | meshing | {name} ({self.config.mesher})")
+        kind = "panel" if motion.type == "revolute" else "part"
         if self.perception.oracle:  # the true surface already
-            mesh = mesh_cloud(completed, self.config.mesher, panel=motion.type == "revolute")
+            mesh = mesh_cloud(completed, self.config.mesher, kind=kind)
         else:  # as the body's walls: P0 saw a panel's outer face, P1 moved back its inner one
             cloud = with_measured(completed, merged.points)
-            mesh, plates = as_plates(mesh_cloud(cloud, self.config.mesher, panel=motion.type == "revolute"),
+            mesh, plates = as_plates(mesh_cloud(cloud, self.config.mesher, kind=kind),
                                      merged.points, merged.normals, cloud, self.T_NS)
             how = f"{how}; meshed with {len(cloud) - len(completed)} measured points it left out; {plates}"
         self.clock("meshing", t0)
@@ -473,7 +474,7 @@ class Loop:
         completed_n, how = self.perception.complete(self.to_norm(static.points), np.zeros(7, np.float32), true_part=true_body,
                                                     to_norm=self.to_norm)
         completed = self.to_world(completed_n)
-        mesh = mesh_cloud(completed, self.config.mesher)
+        mesh = mesh_cloud(completed, self.config.mesher, kind="body")
         if not self.perception.oracle:  # the network blurs a wall's two faces into one sheet; the true surface has both
             mesh, plates = as_plates(mesh, static.points, static.normals, completed, self.T_NS)
             mesh, carving = carved(mesh, [self.c0, *state.opened_scans])

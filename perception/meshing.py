@@ -32,6 +32,12 @@ POISSON_TRIM = 0.05  # share of lowest-density vertices removed (Poisson closes 
 # inner face went from 0.30 covered to 0.93 and the mean interior coverage from 0.764 to 0.807 at an equal E_recon;
 # the drawers, boxes whose faces stand far apart, lost coverage on finer grids (0.98 -> 0.90 at 72) and keep 56.
 PANEL_RESOLUTION = 72
+# UNDC's grid for a static body, plated and carved as the loop makes it. Re-meshing bench_full77's 14 bodies (stop 60):
+# E_recon CD (16 draws) 1.696 at 56 cells, 1.689 at 64, 1.700 at 72; the body's share of the interior covered 0.524,
+# 0.537, 0.535 (table 0: 0.393 -> 0.456 at 64).
+BODY_RESOLUTION = 64
+# Which grid a cloud is meshed on: a drawer's or a box's (UNDC's default), a panel's (a door, a lid), a static body's.
+RESOLUTIONS = {"part": None, "panel": PANEL_RESOLUTION, "body": BODY_RESOLUTION}
 
 
 def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
@@ -41,16 +47,19 @@ def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
     return pcd
 
 
-def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: Path = UNDC_WEIGHTS, panel: bool = False) -> trimesh.Trimesh:
+def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: Path = UNDC_WEIGHTS, kind: str = "part") -> trimesh.Trimesh:
     """A triangle mesh through ``points`` (N, 3); an error names what went wrong instead of an empty mesh.
-    ``panel``: the cloud is a revolute part's (a door, a lid), which UNDC meshes on its finer PANEL_RESOLUTION grid."""
+    ``kind`` (``RESOLUTIONS``): the cloud is a drawer's or a box's ("part"), a revolute part's ("panel": a door, a lid)
+    or a static body's ("body"); UNDC meshes each on its own grid."""
     if mesher not in MESHERS:
         raise InputError(f"unknown mesher {mesher!r}; use one of {', '.join(MESHERS)}")
+    if kind not in RESOLUTIONS:
+        raise ValueError(f"unknown kind of cloud {kind!r}; use one of {', '.join(RESOLUTIONS)}")
     points = np.asarray(points, float)
     if len(points) < 16:
         raise InputError(f"{len(points)} points are too few to mesh")
     if mesher == "undc":
-        out = UNDCNet.load(undc_weights).mesh(points, PANEL_RESOLUTION if panel else None)
+        out = UNDCNet.load(undc_weights).mesh(points, RESOLUTIONS[kind])
         if len(out.faces) == 0:
             raise InputError(f"undc found no surface in {len(points)} points")
         return out

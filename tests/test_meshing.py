@@ -66,8 +66,8 @@ def test_a_part_meshed_with_its_measured_points_keeps_the_handle_its_completion_
     cloud = noisy_cloud(door.mesh, CloudNoise(), UNDCConfig().resolution, rng)
     completed = cloud[cKDTree(door.handle).query(cloud)[0] > 0.02]  # a completion that lost the handle
     measured = door.handle + rng.normal(0.0, 0.002, door.handle.shape)  # the scans saw it
-    assert thin_kept(mesh_cloud(completed, panel=True), door.handle) < 0.2  # 0.05
-    assert thin_kept(mesh_cloud(with_measured(completed, measured), panel=True), door.handle) > 0.5  # 0.60
+    assert thin_kept(mesh_cloud(completed, kind="panel"), door.handle) < 0.2  # 0.05
+    assert thin_kept(mesh_cloud(with_measured(completed, measured), kind="panel"), door.handle) > 0.5  # 0.60
 
 
 def test_undc_without_weights_names_the_command(tmp_path):
@@ -92,7 +92,7 @@ def test_a_doors_completed_cloud_meshed_as_a_panel_keeps_its_inner_face():
     def covered(mesh):
         return np.mean(cKDTree(surface_samples(mesh, 200_000)).query(inner)[0] < radius)
 
-    assert covered(mesh_cloud(cloud, panel=True)) > 0.85  # 0.93
+    assert covered(mesh_cloud(cloud, kind="panel")) > 0.85  # 0.93
     assert covered(mesh_cloud(cloud)) < 0.5
 
 
