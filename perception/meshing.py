@@ -89,7 +89,7 @@ def with_measured(completed: np.ndarray, measured: np.ndarray) -> np.ndarray:
     EMD 2, the part's own interior coverage): 0.436 / 2.80 / 0.938 as completed, 0.424 / 2.71 / 0.941 with these
     points, 0.422 / 2.83 / 0.933 with every measured point (doors lost coverage; in the loop, runs/bench_full80,
     interior coverage 0.922 -> 0.919). The static body, completed from four draws, gained nothing (14 bodies, E_recon
-    CD 1.778 -> 1.779) and is meshed from its completion alone."""
+    CD 1.778 -> 1.779, uncarved) and is meshed from its completion alone."""
     lost = cKDTree(completed).query(measured)[0] > spacing(completed)
     return np.concatenate([completed, measured[lost]])
 
