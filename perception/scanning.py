@@ -38,13 +38,16 @@ HIDDEN_MARGIN = 0.02  # m behind C0's surface on the line of sight: hidden at re
 SLIT_PX = 3
 SLIT_DEPTH = 0.03  # m
 NEARER = 0.1  # m: a nearer front view that gains less than this is not worth another view (a drive, for the robot)
-# Camera pixels a side of a cell of a view's depth map (``View.depth``): 160 x 120 cells of the nearest return, which
-# keep the free space a scan saw (``Scan.seen_through``) in a sixteenth of the full image's bytes. A cell with no return
-# within range takes the nearest of its eight neighbours', so that a point the noise put a cell outside the object's
-# outline is not seen through (0.5 % of a table's rest scan's own points, against 5.9 % without); a cell with a return
+# Camera pixels a side of a cell of a view's depth map (``View.depth``): 320 x 240 cells of the nearest return, which
+# keep the free space a scan saw (``Scan.seen_through``) in a quarter of the full image's bytes. A cell with no return
+# within range takes the nearest return within OUTLINE_GUARD pixels, so that a point the noise put past the object's
+# outline is not seen through (1.3 % of a table's rest scan's own points, against 9.1 % without); a cell with a return
 # keeps its own, so that a cavity seen through an opening is carved at the cell's size (with the neighbours' nearest in
-# every cell, 0.0 % of dishwasher 0's body was carved in the loop, against 5.9 %: benchmarks/HISTORY.md, stop 59).
-DEPTH_CELL = 4
+# every cell, 0.0 % of dishwasher 0's body was carved in the loop, against 5.9 %: stop 59). The bodies' E_recon CD
+# (16 draws) went 1.689 at 4-pixel cells, 1.677 at 2 and 1.678 at 1 pixel, where a one-pixel guard let the cameras
+# see past dishwasher 0's and oven 0's true faces (benchmarks/HISTORY.md, stop 61).
+DEPTH_CELL = 2
+OUTLINE_GUARD = 4  # camera pixels (the 4-pixel cells' eight neighbours before stop 61)
 GRAZING_COS = np.cos(np.deg2rad(85.0))  # a face seen more obliquely takes the slack of one seen at 85 degrees
 
 
@@ -470,12 +473,13 @@ def _through_slit(depth: np.ndarray) -> np.ndarray:
 
 def _cells(depth: np.ndarray) -> np.ndarray:
     """The nearest return of each DEPTH_CELL x DEPTH_CELL cell of a depth image, 0 where it measured nothing (NaN);
-    a cell with nothing within range (inf) takes its eight neighbours' nearest."""
+    a cell with nothing within range (inf) takes the nearest of its neighbours up to OUTLINE_GUARD pixels away."""
     h, w = depth.shape[0] // DEPTH_CELL, depth.shape[1] // DEPTH_CELL
     blocks = depth[:h * DEPTH_CELL, :w * DEPTH_CELL].reshape(h, DEPTH_CELL, w, DEPTH_CELL)
     nearest = np.fmin.reduce(np.fmin.reduce(blocks, axis=3), axis=1)  # fmin: a NaN loses to any number
     nearest = np.nan_to_num(nearest, nan=0.0, posinf=np.inf)
-    return np.where(np.isinf(nearest), minimum_filter(nearest, size=3, mode="nearest"), nearest).astype(np.float32)
+    guard = 2 * -(-OUTLINE_GUARD // DEPTH_CELL) + 1
+    return np.where(np.isinf(nearest), minimum_filter(nearest, size=guard, mode="nearest"), nearest).astype(np.float32)
 
 
 def _lookup(label: np.ndarray, table: dict[int, int]) -> np.ndarray:
