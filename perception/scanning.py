@@ -478,8 +478,8 @@ def _cells(depth: np.ndarray) -> np.ndarray:
     blocks = depth[:h * DEPTH_CELL, :w * DEPTH_CELL].reshape(h, DEPTH_CELL, w, DEPTH_CELL)
     nearest = np.fmin.reduce(np.fmin.reduce(blocks, axis=3), axis=1)  # fmin: a NaN loses to any number
     nearest = np.nan_to_num(nearest, nan=0.0, posinf=np.inf)
-    guard = 2 * -(-OUTLINE_GUARD // DEPTH_CELL) + 1
-    return np.where(np.isinf(nearest), minimum_filter(nearest, size=guard, mode="nearest"), nearest).astype(np.float32)
+    reach = int(np.ceil(OUTLINE_GUARD / DEPTH_CELL))  # cells each side
+    return np.where(np.isinf(nearest), minimum_filter(nearest, size=2 * reach + 1, mode="nearest"), nearest).astype(np.float32)
 
 
 def _lookup(label: np.ndarray, table: dict[int, int]) -> np.ndarray:
