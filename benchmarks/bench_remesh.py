@@ -2,9 +2,9 @@
 
 The loop's meshes feed nothing the robot decides, so the clouds each network run saved
 (`iter_K/part_N.npz`, `body/body.npz`: merged and completed) are all a meshing change needs:
-minutes instead of a bench's hour. The meshes are made as the loop makes them: a part's from its completion with the
-measured points it left out (`with_measured`), the body's from its completion, the walls of both as plates (`as_plates`, from
-each one's scanned cloud), and the body carved by the free space its run's scans saw (`carved`). Prints E_recon CD
+minutes instead of a bench's hour. The meshes are made as the loop makes them (`network_mesh`): a part's from its completion with the
+measured points it left out, the body's from its completion, the walls of both as plates (from each one's scanned
+cloud), and the body carved by the free space its run's scans saw. Prints E_recon CD
 (x1e3), EMD (x1e2) and interior coverage per run and their means for every mesher asked, beside the run's own report
 and the paper's figures.
 Run:
@@ -24,7 +24,7 @@ from drake_recon.errors import InputError
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.reconstruct_job import run_truth
 from perception.interaction_data import scan_frame
-from perception.meshing import DEFAULT_MESHER, MESHERS, as_plates, carved, mesh_cloud, with_measured
+from perception.meshing import DEFAULT_MESHER, MESHERS, network_mesh
 from perception.scanning import Scan
 
 SURFACE = ("E_recon_cd", "E_recon_emd")  # a mean over the body and the parts
@@ -53,13 +53,11 @@ def score(run: Path, report: dict, meshers: list[str]) -> dict:
         meshes, errors = [], []
         for k, (name, saved, part, kind) in enumerate(items):
             truth.rng = np.random.default_rng(k)  # the same truth draws for every mesher
-            cloud = saved["completed"] if kind == "body" else with_measured(saved["completed"], saved["partial_points"])
             try:
-                mesh = mesh_cloud(cloud, mesher, kind=kind)
+                meshes.append(network_mesh(saved["completed"], saved["partial_points"], saved["partial_normals"], kind, T_NS,
+                                           mesher, seen_by)[0])
             except InputError:  # that mesher made nothing of this cloud: it scores as missing
                 continue
-            mesh = as_plates(mesh, saved["partial_points"], saved["partial_normals"], cloud, T_NS)[0]
-            meshes.append(carved(mesh, seen_by)[0] if kind == "body" else mesh)
             errors.append(truth.surface_errors(part, None, meshes[-1]))
         out[mesher] = {f: float(np.mean([e[f] for e in errors])) if errors else float("nan") for f in SURFACE}
         out[mesher] |= {"interior_coverage": truth.interior_coverage(meshes), "parts_meshed": f"{len(meshes)}/{len(items)}"}

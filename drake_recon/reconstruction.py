@@ -28,7 +28,7 @@ from perception.cloud_update import (FITTINGS_REACH, Cloud, door_fittings, label
 from perception.completion_net import CompletionNet
 from perception.interaction_data import scan_frame
 from perception.interaction_net import InteractionNet
-from perception.meshing import DEFAULT_MESHER, as_plates, carved, mesh_cloud, with_measured
+from perception.meshing import DEFAULT_MESHER, mesh_cloud, network_mesh
 from perception.sampling import farthest_point_indices
 from perception.scanning import Scan
 from perception.segmentation_data import END_CLASSES, MOVING, START_CLASSES, STATIC, motion_vector, pair_labels
@@ -405,10 +405,8 @@ class Loop:
         if self.perception.oracle:  # the true surface already
             mesh = mesh_cloud(completed, self.config.mesher, kind=kind)
         else:  # as the body's walls: P0 saw a panel's outer face, P1 moved back its inner one
-            cloud = with_measured(completed, merged.points)
-            mesh, plates = as_plates(mesh_cloud(cloud, self.config.mesher, kind=kind),
-                                     merged.points, merged.normals, cloud, self.T_NS)
-            how = f"{how}; meshed with {len(cloud) - len(completed)} measured points it left out; {plates}"
+            mesh, meshing = network_mesh(completed, merged.points, merged.normals, kind, self.T_NS, self.config.mesher)
+            how = f"{how}; {meshing}"
         self.clock("meshing", t0)
         model = PartModel(name, motion, merged, completed, how, mesh, part if part >= 0 else None)
         model.save(iter_dir)
@@ -474,11 +472,12 @@ class Loop:
         completed_n, how = self.perception.complete(self.to_norm(static.points), np.zeros(7, np.float32), true_part=true_body,
                                                     to_norm=self.to_norm)
         completed = self.to_world(completed_n)
-        mesh = mesh_cloud(completed, self.config.mesher, kind="body")
-        if not self.perception.oracle:  # the network blurs a wall's two faces into one sheet; the true surface has both
-            mesh, plates = as_plates(mesh, static.points, static.normals, completed, self.T_NS)
-            mesh, carving = carved(mesh, [self.c0, *state.opened_scans])
-            how = f"{how}; {plates}; {carving}"
+        if self.perception.oracle:  # the true surface has both faces of each wall already
+            mesh = mesh_cloud(completed, self.config.mesher, kind="body")
+        else:  # the network blurs a wall's two faces into one sheet
+            mesh, meshing = network_mesh(completed, static.points, static.normals, "body", self.T_NS, self.config.mesher,
+                                         [self.c0, *state.opened_scans])
+            how = f"{how}; {meshing}"
         body = PartModel("body", None, static, completed, how, mesh, true_body)
         (self.out / "body").mkdir(exist_ok=True)
         body.save(self.out / "body")

@@ -172,6 +172,20 @@ def as_plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, co
     return plated.apply_transform(np.linalg.inv(T_N)), how
 
 
+def network_mesh(completed: np.ndarray, points: np.ndarray, normals: np.ndarray, kind: str, T_N: np.ndarray,
+                 mesher: str = DEFAULT_MESHER, scans: list[Scan] = ()) -> tuple[trimesh.Trimesh, str]:
+    """The mesh the loop makes of a network's ``completed`` cloud (world frame) of a ``kind`` (``RESOLUTIONS``) whose
+    scanned cloud is ``points``, ``normals``: a moving part's with the measured points its completion left out
+    (``with_measured``), a static body's from its completion alone and carved by the free space ``scans`` saw; the
+    walls of both as plates. One place, so that ``benchmarks/bench_remesh.py`` meshes as the loop does. Says what it did."""
+    cloud = completed if kind == "body" else with_measured(completed, points)
+    mesh, plates = as_plates(mesh_cloud(cloud, mesher, kind=kind), points, normals, cloud, T_N)
+    if kind != "body":
+        return mesh, f"meshed with {len(cloud) - len(completed)} measured points it left out; {plates}"
+    mesh, carving = carved(mesh, scans)
+    return mesh, f"{plates}; {carving}"
+
+
 def _plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, completed: np.ndarray) -> tuple[trimesh.Trimesh, str]:
     t = wall_thickness(points, normals)
     if t is None:
