@@ -58,8 +58,13 @@ def test_sdf_loads_and_joints_match_ground_truth(object_dirs, category, seed, va
             assert (d / rel).is_file()
 
 
+# Opening shares each part is checked at, alone: every 4 % of the range, a door's 4-8 degrees, so that a part sweeping
+# through another's handle is caught on the way and not only where it ends (refrigerator seed 1's freezer handle).
+TRAVEL = np.linspace(0.0, 1.0, 26)[1:]
+
+
 @pytest.mark.parametrize("category,seed,variant", CASES)
-def test_parts_clear_the_body_closed_and_fully_open(object_dirs, category, seed, variant):
+def test_parts_clear_the_body_and_each_other_along_their_travel(object_dirs, category, seed, variant):
     d = object_dirs(category, seed, variant)
     gt = GroundTruth.load(d / "object.json")
     builder, plant, scene_graph = _plant(d, adjacent_filters=False)
@@ -68,7 +73,7 @@ def test_parts_clear_the_body_closed_and_fully_open(object_dirs, category, seed,
     plant_context = plant.GetMyMutableContextFromRoot(context)
     sg_context = scene_graph.GetMyContextFromRoot(context)
     inspector = scene_graph.model_inspector()
-    for fractions in [{}] + [{p.name: 1.0} for p in gt.moving_parts if p.behind is None]:
+    for fractions in [{}] + [{p.name: f} for p in gt.moving_parts if p.behind is None for f in TRAVEL]:
         _set_q(plant, plant_context, gt, fractions)
         query = scene_graph.get_query_output_port().Eval(sg_context)
         deep = [(plant.GetBodyFromFrameId(inspector.GetFrameId(pp.id_A)).name(),

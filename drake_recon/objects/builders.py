@@ -14,6 +14,8 @@ from drake_recon.objects.model import Box, Cylinder, Joint, Part, Primitive
 GAP = 0.003  # m, clearance between a moving part and the body
 PANEL_DENSITY = 600.0  # kg/m^3, as the SDF writer's inertias
 HANDLE_STYLES = ("bar", "knob", "lip", "pull")
+HANDLE_MAX_Z = 1.1  # m: a tall door's vertical handle stands no higher, within the arm's reach
+HANDLE_INSET = 0.015  # m: a vertical handle's ends stay this far inside its panel (a pull's plate reaches 12 mm past its length)
 
 BODY_COLOR = (0.78, 0.72, 0.62)
 PART_COLORS = [(0.45, 0.60, 0.78), (0.80, 0.52, 0.40), (0.55, 0.72, 0.48), (0.75, 0.62, 0.82), (0.85, 0.78, 0.40)]
@@ -60,6 +62,13 @@ def handle(style: str, face_x: float, at: tuple[float, float], vertical: bool, l
     ends = [(y, z - length / 2 + 0.01), (y, z + length / 2 - 0.01)] if vertical else [(y - length / 2 + 0.01, z), (y + length / 2 - 0.01, z)]
     posts = [box((face_x, py - 0.007, pz - 0.007), (face_x + off - 0.008, py + 0.007, pz + 0.007)) for py, pz in ends]
     return posts + [Cylinder(center=(face_x + off, y, z), radius=0.009, length=length, axis=axis)]
+
+
+def handle_height(z0: float, z1: float, length: float) -> float:
+    """The centre height of a vertical handle ``length`` long on a panel spanning z0..z1: mid-height, no higher than
+    HANDLE_MAX_Z, and wholly on the panel. Capped alone, a top freezer door's handle hung below that door, in front
+    of the one under it, which then swung the freezer door open with it (refrigerator seed 1 in the loop)."""
+    return float(np.clip(min((z0 + z1) / 2, HANDLE_MAX_Z), z0 + length / 2 + HANDLE_INSET, z1 - length / 2 - HANDLE_INSET))
 
 
 def _margins(overlay) -> tuple[float, float, float, float]:
@@ -117,7 +126,7 @@ def side_door(name: str, y: tuple[float, float], z: tuple[float, float], front_x
     free_y = y0 + 0.05 if hinge_left else y1 - 0.05
     hl = min(0.5 * (z1 - z0), 0.35)
     groups = {"panel": panel + (inner or []),
-              "handle": handle(style, xf + thickness, (free_y, min((z0 + z1) / 2, 1.1)), vertical=True, length=hl)}
+              "handle": handle(style, xf + thickness, (free_y, handle_height(z0, z1, hl)), vertical=True, length=hl)}
     hinge_y = y1 if hinge_left else y0
     joint = Joint("revolute", origin=(xf, hinge_y, z0), axis=(0.0, 0.0, 1.0 if hinge_left else -1.0),
                   lower=0.0, upper=float(rng.uniform(1.6, 2.0)),

@@ -106,8 +106,8 @@ def _storage(rng, variant):
         shell.append(b.box((D / 2 + b.GAP, yo[0], comp[0]), (D / 2 + b.GAP + tf, half, comp[1])))  # fixed panel
         xs = D / 2 + 2 * b.GAP + tf
         panel = [b.box((xs, half - 0.02, comp[0] + b.GAP), (xs + tf, yo[1] + t / 2, comp[1] - b.GAP))]  # overlaps the fixed panel
-        hz = (comp[0] + comp[1]) / 2
-        groups = {"panel": panel, "handle": b.handle("lip", xs + tf, (yo[1] - 0.04, min(hz, 1.1)), True, min(0.3, 0.5 * (comp[1] - comp[0])))}
+        hl = min(0.3, 0.5 * (comp[1] - comp[0]))
+        groups = {"panel": panel, "handle": b.handle("lip", xs + tf, (yo[1] - 0.04, b.handle_height(*comp, hl)), True, hl)}
         travel = float(rng.uniform(0.8, 0.95)) * (half - yo[0])
         joint = Joint("prismatic", origin=(xs, half, comp[0]), axis=(0.0, -1.0, 0.0), lower=0.0, upper=travel,
                       damping=float(rng.uniform(2.0, 6.0)), friction=float(rng.uniform(0.5, 2.0)))
