@@ -524,7 +524,7 @@ class Executive:
         it; a fridge's inner side walls drew the opened views 9-23 cm off."""
         if moved is None:
             return points
-        keep = ~moved.marks(points)
+        keep = moved.off_part(points)
         keep[keep] = ~self.scanner.hidden_at_rest(points[keep], c0, None if normals is None else normals[keep])
         return points[keep]
 
@@ -595,7 +595,8 @@ class Executive:
         Ts, placed = [], []
         for p, n in with_normals[1:]:
             # The moved part left out where C0 has no counterpart for it (a drawer's open box)
-            source, source_normals = (p, n) if carried is not None else (_unmoved(p, moved), _unmoved(n, moved, p))
+            keep = np.ones(len(p), bool) if moved is None or carried is not None else moved.off_part(p)
+            source, source_normals = p[keep], n[keep]
             T = _rounds(lambda T: register(_apply(T, source), target, source_normals=source_normals @ T[:3, :3].T,
                                            target_normals=target_normals, hold_weak=True, carried=carried))
             Ts.append(T @ T0)

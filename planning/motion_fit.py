@@ -28,6 +28,7 @@ PART_SLAB = 0.07  # m; a door at rest lies within its thickness behind, and its 
 # leaves its rest place empty but for the frame around it (every opened door and lid of bench_full67 and bench_full68,
 # networks and oracle: 0.03 to 0.39; ten more test objects': 0.02 to 0.49).
 AT_REST_TOLERANCE, AT_REST_SHARE = 0.015, 0.8
+OUTLINE_MIN_POINTS = 30  # a drawer's points in front of the contact that outline it (``MovedPart.off_part``)
 
 
 @dc.dataclass
@@ -134,6 +135,22 @@ class MovedPart:
     def marks(self, points: np.ndarray) -> np.ndarray:
         """The points that may lie on the part in either state (``disturbed``)."""
         return disturbed(self.fit, self.start, points)
+
+    def off_part(self, points: np.ndarray) -> np.ndarray:
+        """Of a view of the opened state, the points a comparison with C0 can use: neither marked nor, for a drawer,
+        behind where the cup first held it within the outline (5th-95th percentiles across its axis) of the view's
+        points in front of it, the drawer pulled out. There C0 saw the closed front alone, and the view sees the
+        drawer's own inside and its compartment: through a table's drawer as wide as its apron (table seed 2), the
+        drawer's inner back wall, 7-10 cm behind the front, drew the views onto that front, 7 cm off along the pull."""
+        p = np.asarray(points, float)
+        marked = self.marks(p)
+        if self.fit.type != "prismatic" or marked.sum() < OUTLINE_MIN_POINTS:
+            return ~marked
+        a = self.fit.direction / np.linalg.norm(self.fit.direction)
+        across = np.linalg.svd(a[None])[2][1:]  # two unit axes normal to the pull
+        uv = p @ across.T
+        lo, hi = np.percentile(uv[marked], [5, 95], axis=0)
+        return ~marked & ~np.all((uv >= lo) & (uv <= hi), axis=1)
 
     def carried(self, points: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """Of a scan at rest, the points on a door or lid (``on_part``), turned by M over its range to where the part

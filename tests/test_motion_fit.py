@@ -92,6 +92,24 @@ def test_the_door_c0_saw_is_carried_to_where_it_opened_and_its_neighbours_stay()
     assert moved.carried(np.stack([side_wall]), normals[2:]) is None  # nothing on the door
 
 
+def test_a_view_of_a_pulled_drawer_compares_only_what_c0_could_see():
+    from planning.motion_fit import MovedPart
+
+    # A drawer 0.6 m wide whose front stood at x = 0.2 (the cup held it there), pulled out 0.25 m along +x.
+    rng = np.random.default_rng(0)
+    drawer = MovedPart(FittedMotion("prismatic", np.zeros(3), np.array([1.0, 0.0, 0.0]), 0.25, 0.0, np.inf), np.array([0.2, 0.0, 0.6]))
+    front = np.column_stack([np.full(400, 0.45), rng.uniform(-0.3, 0.3, 400), rng.uniform(0.55, 0.65, 400)])  # pulled out
+    back = np.column_stack([np.full(200, 0.1), rng.uniform(-0.25, 0.25, 200), rng.uniform(0.57, 0.63, 200)])  # its inner back wall
+    leg = np.column_stack([np.full(100, 0.2), np.full(100, 0.5), rng.uniform(0.0, 0.7, 100)])  # beside the drawer
+    top = np.column_stack([rng.uniform(-0.25, 0.2, 300), rng.uniform(-0.6, 0.6, 300), np.full(300, 0.75)])  # above it
+    keep = drawer.off_part(np.concatenate([front, back, leg, top]))
+    assert not keep[:600].any()  # the drawer, out and in: C0 saw only its closed front there
+    assert keep[600:].all()  # the table around it
+    door = MovedPart(FittedMotion("revolute", np.zeros(3), np.array([0.0, 0.0, 1.0]), 1.0, 0.0, 0.4), np.array([0.4, 0.0, 0.5]))
+    points = np.concatenate([front, back, leg, top])
+    np.testing.assert_array_equal(door.off_part(points), ~door.marks(points))  # a door: what it swept, as before
+
+
 def test_a_lid_that_fell_shut_when_let_go_is_found_at_rest_in_the_opened_scan():
     from planning.motion_fit import MovedPart
 
