@@ -14,7 +14,7 @@ from drake_recon.objects.model import Box, Cylinder, Joint, Part, Primitive
 GAP = 0.003  # m, clearance between a moving part and the body
 PANEL_DENSITY = 600.0  # kg/m^3, as the SDF writer's inertias
 HANDLE_STYLES = ("bar", "knob", "lip", "pull")
-HANDLE_MAX_Z = 1.1  # m: a tall door's vertical handle stands no higher, within the arm's reach
+HANDLE_MAX_Z = 1.1  # m: a tall door's vertical handle is lowered to this, within the arm's reach
 HANDLE_INSET = 0.015  # m: a vertical handle's ends stay this far inside its panel (a pull's plate reaches 12 mm past its length)
 
 BODY_COLOR = (0.78, 0.72, 0.62)
@@ -65,8 +65,8 @@ def handle(style: str, face_x: float, at: tuple[float, float], vertical: bool, l
 
 
 def handle_height(z0: float, z1: float, length: float) -> float:
-    """The centre height of a vertical handle ``length`` long on a panel spanning z0..z1: mid-height, no higher than
-    HANDLE_MAX_Z, and wholly on the panel. Capped alone, a top freezer door's handle hung below that door, in front
+    """The centre height of a vertical handle ``length`` long on a panel spanning z0..z1: mid-height, lowered toward
+    HANDLE_MAX_Z, but wholly on the panel. Capped alone, a top freezer door's handle hung below that door, in front
     of the one under it, which then swung the freezer door open with it (refrigerator seed 1 in the loop)."""
     return float(np.clip(min((z0 + z1) / 2, HANDLE_MAX_Z), z0 + length / 2 + HANDLE_INSET, z1 - length / 2 - HANDLE_INSET))
 
