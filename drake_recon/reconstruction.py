@@ -21,7 +21,7 @@ from drake_recon.interact_job import (INNER_SCAN_POINTS, MIN_OPENED, Action, Loo
                                       believed_open, execute, oracle_actions)
 from drake_recon.metrics import axis_errors, mean_iou, n_executed, segmentation_accuracy
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
-from perception.action_selection import best_candidate, hot_count, should_stop
+from perception.action_selection import best_candidate, hot_count, masked, should_stop
 from perception.cloud_update import (FITTINGS_REACH, Cloud, door_fittings, labels_the_motion_allows, labels_the_rest_part_holds,
                                      masked_exterior, merge, opened_amount, outline_overlap, part_cloud,
                                      start_labels_the_motion_allows, start_labels_the_panel_holds, update_static)
@@ -97,9 +97,8 @@ class LoopState:
     """What the loop carries from one iteration to the next (and what ``resume`` reloads)."""
 
     static: Cloud  # the static cloud C0^k, updated after every reconstructed part
-    # C0's own points not yet reconstructed: the interaction map's input. The interior an opening
-    # revealed lies behind a part that is closed again, out of the cup's reach, and would only thin
-    # out the exterior's samples (and with them Count(I > T_a)).
+    # C0's exterior points not yet reconstructed: where the interaction map keeps its values (``masked``). The
+    # interior an opening revealed lies behind a part that is closed again, out of the cup's reach.
     exterior: Cloud
     failed: list = dc.field(default_factory=list)  # points of failed pulls
     parts: list = dc.field(default_factory=list)  # PartModel
@@ -247,10 +246,14 @@ class Loop:
                 if candidates:
                     return candidates[0], name
             return None, "ORACLE: every reachable part tried"
-        cloud = state.exterior
-        idx = farthest_point_indices(cloud.points, PAPER.n_points, self.rng)
-        pts, nrm = cloud.points[idx], cloud.normals[idx]
+        # The map of C0's whole exterior, the mask on its output (the paper's step 9). Masked on its input, the map
+        # lost the parts beside a masked one: after one of table seed 1's three drawers, Count(I > T_a) on the other
+        # two was 0 in 6 of 8 draws (76 and 61 in the others); on the whole exterior, 30-94.
+        rest = self.c0.for_interaction
+        idx = farthest_point_indices(rest.points, PAPER.n_points, self.rng)
+        pts, nrm = rest.points[idx], rest.normals[idx]
         I, D = self.perception.interactability(_apply(self.T_IS, pts), nrm)
+        I = masked(I, pts, state.exterior.points)
         failed = [np.asarray(p) for p in state.failed]
         n_hot = hot_count(pts, I, failed, self.loop.selection)
         eye = self.to_norm(self.c0.camera_poses[0][:3, 3])

@@ -2,7 +2,7 @@
 
 Highest I first, judged by the median over the patch within r of each point; a failed pull
 drops every candidate within r of its point; a reconstructed part's points are masked out
-before the map is computed again; the loop stops after an iteration when Count(I > T_a) < T_c
+of the map, computed again on C0's whole exterior; the loop stops after an iteration when Count(I > T_a) < T_c
 over the candidates left. All three figures are
 configuration (the paper's by default).
 """
@@ -42,6 +42,12 @@ def off_seam(points: np.ndarray, part_points: np.ndarray, margin: float = PART_M
     if not len(part_points):
         return np.ones(len(points), bool)
     return cKDTree(part_points).query(points, distance_upper_bound=margin)[0] >= margin
+
+
+def masked(I: np.ndarray, points: np.ndarray, exterior: np.ndarray) -> np.ndarray:
+    """The map ``I`` of ``points`` drawn from C0's exterior, 0 where the mask took a point out of what is left of it
+    (``exterior``, a subset of the same points)."""
+    return np.where(cKDTree(exterior).query(points, distance_upper_bound=1e-9)[0] == 0.0, I, 0.0)
 
 
 def hot_count(points: np.ndarray, I: np.ndarray, failed: list[np.ndarray], config: SelectionConfig) -> int:
