@@ -248,7 +248,7 @@ class Loop:
             return None, "ORACLE: every reachable part tried"
         # The map of C0's whole exterior, the mask on its output (the paper's step 9). Masked on its input, the map
         # lost the parts beside a masked one: after one of table seed 1's three drawers, Count(I > T_a) on the other
-        # two was 0 in 6 of 8 draws (76 and 61 in the others); on the whole exterior, 30-94.
+        # two was under T_c in 6 of 8 draws (76 and 61 in the others); on the whole exterior, 30-94.
         rest = self.c0.for_interaction
         idx = farthest_point_indices(rest.points, PAPER.n_points, self.rng)
         pts, nrm = rest.points[idx], rest.normals[idx]
