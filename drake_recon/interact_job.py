@@ -444,7 +444,7 @@ def _network_loop(exe: Executive, world: World, gt: GroundTruth, c0: Scan, syste
         D = system.GetOutputPort("directions").Eval(sys_context)
         t_infer.append(time.perf_counter() - ti)
         n_hot = hot_count(pts, I, failed, config.selection)
-        if should_stop(n_hot, config.selection, n_executed(actions)):
+        if should_stop(n_hot, config.selection, n_executed(actions), len(found)):
             stop = f"terminated: Count(I > {config.selection.T_a}) = {n_hot} < {config.selection.T_c} (candidates left)"
             break
         i = best_candidate(pts, I, failed, config.selection)

@@ -257,7 +257,7 @@ class Loop:
         failed = [np.asarray(p) for p in state.failed]
         n_hot = hot_count(pts, I, failed, self.loop.selection)
         eye = self.to_norm(self.c0.camera_poses[0][:3, 3])
-        if should_stop(n_hot, self.loop.selection, n_executed([r["action"] for r in state.iterations])):
+        if should_stop(n_hot, self.loop.selection, n_executed([r["action"] for r in state.iterations]), len(state.parts)):
             why = f"terminated: Count(I > {self.loop.selection.T_a:.2f}) = {n_hot} < {self.loop.selection.T_c} (candidates left)"
             # The map the loop stopped on, for the report: why no (further) part was tried.
             interactability_picture(self.to_norm(pts), I, None, None, eye, self.out / "final_map.png", f"I{k}, the loop stopped: {why}")

@@ -3,8 +3,8 @@
 Highest I first, judged by the median over the patch within r of each point; a failed pull
 drops every candidate within r of its point; a reconstructed part's points are masked out
 of the map, computed again on C0's whole exterior; the loop stops after an iteration when Count(I > T_a) < T_c
-over the candidates left. All three figures are
-configuration (the paper's by default).
+over the candidates left, once a part has been found or ``blind_pulls`` pulls found none. T_a, T_c
+and r are configuration (the paper's by default).
 """
 
 from __future__ import annotations
@@ -27,6 +27,10 @@ class SelectionConfig:
     T_a: float = PAPER.T_a
     T_c: int = PAPER.T_c
     r: float = PAPER.r  # m
+    # Ours: executed pulls the map's best candidate gets while no part has been found, whatever Count(I > T_a).
+    # One failed pull on the body is weak evidence of no part: trash can seed 6's map peaked on its body (0.19),
+    # its lid (0.085) was the next candidate, and one try left the can at 0 of 1 parts.
+    blind_pulls: int = 2
 
 
 def live(points: np.ndarray, failed: list[np.ndarray], config: SelectionConfig) -> np.ndarray:
@@ -56,12 +60,12 @@ def hot_count(points: np.ndarray, I: np.ndarray, failed: list[np.ndarray], confi
     return int(np.count_nonzero((I > config.T_a) & live(points, failed, config)))
 
 
-def should_stop(n_hot: int, config: SelectionConfig, n_executed: int) -> bool:
-    """The paper's test (step 10), which follows an iteration's update: until the robot has executed a pull the
-    map gets its best one, so a part whose map stays under T_a is still tried once (both test trash cans' maps
-    peaked at 0.09 on their lids, T_a 0.40), and candidates no base pose reaches (skipped, not executed) do not
-    use that try up."""
-    return n_executed > 0 and n_hot < config.T_c
+def should_stop(n_hot: int, config: SelectionConfig, n_executed: int, n_found: int) -> bool:
+    """The paper's test (step 10), which follows an iteration's update. Until a part has been found the map gets its
+    best pull, up to ``config.blind_pulls`` executed ones, so a part whose map stays under T_a is still tried (both
+    test trash cans' maps peaked at 0.09 on their lids, T_a 0.40), and candidates no base pose reaches (skipped, not
+    executed) do not use those tries up."""
+    return n_executed > 0 and n_hot < config.T_c and (n_found > 0 or n_executed >= config.blind_pulls)
 
 
 def best_candidate(points: np.ndarray, I: np.ndarray, failed: list[np.ndarray], config: SelectionConfig) -> int | None:

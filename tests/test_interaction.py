@@ -89,10 +89,13 @@ def test_selection_drops_near_failures_and_terminates():
     assert best_candidate(pts, I, [], cfg) == 0
     assert best_candidate(pts, I, [pts[0]], cfg) == 2  # the second lies within r = 0.05 m of the failure
     assert best_candidate(pts, I, [pts[0], pts[2]], cfg) is None
-    assert should_stop(29, cfg, 1) and not should_stop(30, cfg, 1)
-    assert not should_stop(0, cfg, 0)  # the first map always gets its best pull
-    # ... and a candidate no base pose reached was skipped, not executed: it does not use that pull up.
-    assert not should_stop(0, cfg, n_executed([{"executed": False}])) and should_stop(0, cfg, n_executed([{"executed": False}, {}]))
+    assert should_stop(29, cfg, 1, 1) and not should_stop(30, cfg, 1, 1)
+    assert not should_stop(0, cfg, 0, 0)  # the first map always gets its best pull
+    # Until a part is found the best candidate gets blind_pulls (2) executed pulls, however cold the map ...
+    assert not should_stop(0, cfg, 1, 0) and should_stop(0, cfg, 2, 0)
+    # ... and a candidate no base pose reached was skipped, not executed: it does not use a pull up.
+    skipped = [{"executed": False}]
+    assert not should_stop(0, cfg, n_executed(skipped + [{}]), 0) and should_stop(0, cfg, n_executed(skipped + [{}, {}]), 0)
     # A lone spike among cold points loses to a patch that is warm all over: the cup seals on a patch.
     patch = np.column_stack([np.linspace(0.5, 0.58, 9), np.zeros(9), np.zeros(9)])
     spike = np.column_stack([np.linspace(0.0, 0.08, 9), np.zeros(9), np.zeros(9)])
