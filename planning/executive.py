@@ -42,6 +42,14 @@ HEAD_TOLERANCE, HEAD_PATIENCE = 0.02, 2.0  # rad, s: a view is taken once the he
 # Every COARSE_STRIDE-th source point is used while the correspondence distance exceeds COARSE_UNTIL (m): a
 # neighbour query's cost grows with its bound, and the coarse stages only bring the cloud within the fine ones' reach.
 COARSE_STRIDE, COARSE_UNTIL = 3, 0.015
+# C0's side views onto its front view. The drive there leaves a side view up to 18 cm off (storage seed 12; the yaw's
+# drift times 2-3 m), and from there ICP's 6 cm pairs hold almost none of the right ones: it slid off and gave up,
+# the view unregistered (storage seed 12: 184 mm off; refrigerator seed 9: 110 mm off, and 15 pulls found no door
+# where C0 put it). When under SIDE_MIN_OVERLAP of the view lands within SIDE_OVERLAP_TOLERANCE of the front view,
+# it is registered again from SIDE_VIEW_REACH (both 2-4 mm off then). From SIDE_VIEW_REACH every time, views that
+# start a few cm off slid instead (microwave seed 0: 43 -> 103 mm); registered well, 45-73 % of a view overlaps.
+SIDE_VIEW_REACH = 0.15  # m
+SIDE_MIN_OVERLAP, SIDE_OVERLAP_TOLERANCE = 0.2, 0.01  # share of the view's points, m
 # m: a voxel's residual against the odometry prior of a localisation. Far above the sensor's 3 mm because a
 # view's points are far from independent: at 3 mm a flat cabinet front slid the base 7-17 cm along itself.
 PRIOR_RESIDUAL_SIGMA = 0.03
@@ -554,7 +562,7 @@ class Executive:
                 side.append(self.capture())
             else:
                 missed.append(f"side view {k + 1}")
-        side = [_moved_view(v, register(v.points, front.points)) for v in side]
+        side = [_moved_view(v, register_side_view(v.points, front.points)) for v in side]
         if c0 is None:
             scan = self.scanner.fused_rest_scan(self.context, first_look, front, side, self.rng, n_points)
         else:
@@ -944,6 +952,18 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
     if np.linalg.norm(T[:2, 3]) > MAX_SHIFT or abs(np.degrees(x[2])) > MAX_YAW_DEG:
         return np.eye(4)
     return T
+
+
+def register_side_view(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """A side view of C0 (``source``) onto its front view: ``register``, again from SIDE_VIEW_REACH where the first
+    left under SIDE_MIN_OVERLAP of the view on the front view (it started too far off for ICP's pairs)."""
+    tree = cKDTree(target)
+
+    def overlap(T: np.ndarray) -> float:
+        return float(np.mean(np.isfinite(tree.query(_apply(T, source[::10]), distance_upper_bound=SIDE_OVERLAP_TOLERANCE)[0])))
+
+    T = register(source, target)
+    return T if overlap(T) >= SIDE_MIN_OVERLAP else register(source, target, max_distance=SIDE_VIEW_REACH)
 
 
 def _reference(points: np.ndarray, normals: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:

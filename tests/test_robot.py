@@ -13,7 +13,7 @@ from planning.control import RobotCommand
 from perception.scanning import Scan, Scanner, View, view_error_mm
 from drake_recon.interact_job import Action, execute
 from drake_recon.metrics import action_accuracy
-from planning.executive import NO_BASE_POSE, Executive, _planar, register
+from planning.executive import NO_BASE_POSE, Executive, _planar, register, register_side_view
 from planning.motion_fit import FittedMotion, MovedPart
 from planning.scene import PlanningScene
 from conftest import scan_with
@@ -175,6 +175,23 @@ def test_localisation_on_a_flat_front_stays_where_odometry_put_it():
     T = register(view, c0, prior_sigma=sigma, pivot=f["base"])
     error = f["E"] @ np.linalg.inv(T)  # the base's true pose error after the correction
     assert np.linalg.norm(error[:2, 3]) < 0.02 and abs(np.arctan2(error[1, 0], error[0, 0])) < np.deg2rad(0.5)
+
+
+def test_a_side_view_that_starts_far_off_is_registered_from_farther():
+    # Storage seed 12's first C0 side view (noise seed 0) and the front view, thinned to 3 cm (mm): the drive left it
+    # 18 cm off, where ICP's 6 cm pairs slid off and gave up, and C0 kept it there (184 mm off in the run, 2.3 now).
+    f = np.load(Path(__file__).parent / "fixtures" / "far_side_view.npz")
+    source, clean, target = (f[k] / 1000.0 for k in ("source_mm", "clean_mm", "target_mm"))
+
+    def off_mm(T):
+        return np.linalg.norm(source @ T[:3, :3].T + T[:3, 3] - clean, axis=1).mean() * 1000
+
+    assert off_mm(register(source, target)) > 100
+    T = register_side_view(source, target)
+    assert off_mm(T) < 20
+    # A view that starts near: the first registration stands.
+    near = source @ T[:3, :3].T + T[:3, 3]
+    assert np.array_equal(register_side_view(near, target), register(near, target))
 
 
 def test_registration_refuses_a_pose_jump_odometry_cannot_make(scanner_of):
