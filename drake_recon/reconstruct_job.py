@@ -30,7 +30,7 @@ from drake_recon.metrics import action_accuracy, axis_errors
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.objects.source import DEMO_OBJECT, ObjectSource
 from drake_recon.pictures import mesh_error_picture, model_picture, scan_picture
-from drake_recon.reconstruction import Loop, LoopState, ModelFiles, OraclePerception, PartModel, Perception, ReconstructConfig, cloud_of
+from drake_recon.reconstruction import Loop, LoopState, ModelFiles, OraclePerception, PartModel, Perception, ReconstructConfig
 from drake_recon.world import LOOP_TIME_STEP, Scenario, build_world
 from perception.action_selection import SelectionConfig
 from perception.cloud_update import Cloud
@@ -89,7 +89,7 @@ def reconstruct(source: ObjectSource, out: Path, seed: int = 0, oracle: bool = F
         (out / "c0").mkdir(exist_ok=True)
         c0.save(out / "c0")
         scan_picture(c0, out / "c0" / "scan.png", f"C0 of {source.describe()} (colour: true part, for the eye only)")
-        state = LoopState(static=cloud_of(c0), exterior=cloud_of(c0.for_interaction))
+        state = LoopState.at_rest(c0)
     else:
         c0 = Scan.load(out / "c0" / "scan.npz")
         world.set_joint_positions(exe.context, state.object_q)  # the simulated world as the killed run left it
@@ -191,12 +191,13 @@ def _resume(out: Path, truth: Truth, say) -> LoopState | None:
         if int(stale.name.split("_")[1]) >= k:
             shutil.rmtree(stale)  # cut off mid-iteration: redone
     if not records:
-        c0 = Scan.load(out / "c0" / "scan.npz")
-        return LoopState(static=cloud_of(c0), exterior=cloud_of(c0.for_interaction))
+        return LoopState.at_rest(Scan.load(out / "c0" / "scan.npz"))
     last = np.load(out / f"iter_{k - 1}" / "state.npz")
-    state = LoopState(static=Cloud(last["static_points"], last["static_normals"]),
-                      exterior=Cloud(last["exterior_points"], last["exterior_normals"]), failed=last["failed"].tolist(),
-                      iterations=records, object_q=records[-1]["object_q"])
+    if "candidates" not in last.files:
+        raise InputError(f"{out} was written by an older drake-recon, whose loop state this one cannot resume; "
+                         "run it again into a new --out")
+    state = LoopState(static=Cloud(last["static_points"], last["static_normals"]), candidates=last["candidates"],
+                      failed=last["failed"].tolist(), iterations=records, object_q=records[-1]["object_q"])
     for r in records:
         it = out / f"iter_{r['iteration']}"
         if (it / "scan.npz").is_file():

@@ -21,9 +21,9 @@ from drake_recon.interact_job import (INNER_SCAN_POINTS, MIN_OPENED, Action, Loo
                                       believed_open, execute, oracle_actions)
 from drake_recon.metrics import axis_errors, mean_iou, n_executed, segmentation_accuracy
 from drake_recon.pictures import completion_picture, interactability_picture, segmentation_picture
-from perception.action_selection import best_candidate, hot_count, masked, should_stop
+from perception.action_selection import best_candidate, hot_count, should_stop
 from perception.cloud_update import (FITTINGS_REACH, Cloud, door_fittings, labels_the_motion_allows, labels_the_rest_part_holds,
-                                     masked_exterior, merge, opened_amount, outline_overlap, part_cloud,
+                                     masked_candidates, merge, opened_amount, outline_overlap, part_cloud,
                                      start_labels_the_motion_allows, start_labels_the_panel_holds, update_static)
 from perception.completion_net import CompletionNet
 from perception.interaction_data import scan_frame
@@ -97,14 +97,18 @@ class LoopState:
     """What the loop carries from one iteration to the next (and what ``resume`` reloads)."""
 
     static: Cloud  # the static cloud C0^k, updated after every reconstructed part
-    # C0's exterior points not yet reconstructed: where the interaction map keeps its values (``masked``). The
-    # interior an opening revealed lies behind a part that is closed again, out of the cup's reach.
-    exterior: Cloud
+    # Over C0's exterior (``Scan.for_interaction``), the points not yet reconstructed: where the interaction map keeps
+    # its values. The interior an opening revealed lies behind a part that is closed again, out of the cup's reach.
+    candidates: np.ndarray
     failed: list = dc.field(default_factory=list)  # points of failed pulls
     parts: list = dc.field(default_factory=list)  # PartModel
     iterations: list = dc.field(default_factory=list)  # each iteration's record
     object_q: dict = dc.field(default_factory=dict)  # the simulated object's joints at the end (to resume the world)
     opened_scans: list = dc.field(default_factory=list)  # every C1 (Scan): with C0, the free space that carves the body
+
+    @classmethod
+    def at_rest(cls, c0: Scan) -> "LoopState":
+        return cls(static=cloud_of(c0), candidates=np.ones(len(c0.for_interaction.points), bool))
 
     def keep(self, part: PartModel) -> None:
         """A new part, or one seen again (``repeated_part``) in the place of its earlier model."""
@@ -253,7 +257,7 @@ class Loop:
         idx = farthest_point_indices(rest.points, PAPER.n_points, self.rng)
         pts, nrm = rest.points[idx], rest.normals[idx]
         I, D = self.perception.interactability(_apply(self.T_IS, pts), nrm)
-        I = masked(I, pts, state.exterior.points)
+        I = np.where(state.candidates[idx], I, 0.0)
         failed = [np.asarray(p) for p in state.failed]
         n_hot = hot_count(pts, I, failed, self.loop.selection)
         eye = self.to_norm(self.c0.camera_poses[0][:3, 3])
@@ -418,7 +422,7 @@ class Loop:
         state.keep(model)
         # The update (loop step 9): the part leaves the static cloud, what its opening revealed joins it.
         state.static = update_static(S, L0, C1, L1)
-        state.exterior = masked_exterior(state.exterior, S, L0, merged)
+        state.candidates = masked_candidates(state.candidates, self.c0.for_interaction.points, S, L0, merged)
         record |= {"result": "reconstructed", "part": name, "fitted": motion.to_dict(), "completion": how,
                    "n_moving_start": n_moving, "static_points": len(state.static)}
         self.say(f"iter {k} | {name} reconstructed; the static cloud now holds {len(state.static)} points")
@@ -430,7 +434,7 @@ class Loop:
         way, so the region it swept leaves the map's input, as a reconstructed part's does."""
         point = np.asarray(o.entry["point"])
         state.failed.append(point.tolist())
-        state.exterior = state.exterior.subset(~disturbed(o.fit, point, state.exterior.points))
+        state.candidates &= ~disturbed(o.fit, point, self.c0.for_interaction.points)
         record["result"] = f"no part: {why}; the region it swept is left out of the map"
         self.say(f"iter {k} | {record['result']}")
         return record
@@ -491,7 +495,7 @@ class Loop:
     def save_iteration(self, state: LoopState, record: dict, k: int) -> None:
         iter_dir = self.out / f"iter_{k}"
         np.savez_compressed(iter_dir / "state.npz", static_points=state.static.points, static_normals=state.static.normals,
-                            exterior_points=state.exterior.points, exterior_normals=state.exterior.normals,
+                            candidates=state.candidates,
                             failed=np.asarray(state.failed, float).reshape(-1, 3))
         record["object_q"] = state.object_q
         # Written last: an iteration folder without it was cut off and is redone on resume.

@@ -48,12 +48,6 @@ def off_seam(points: np.ndarray, part_points: np.ndarray, margin: float = PART_M
     return cKDTree(part_points).query(points, distance_upper_bound=margin)[0] >= margin
 
 
-def masked(I: np.ndarray, points: np.ndarray, exterior: np.ndarray) -> np.ndarray:
-    """The map ``I`` of ``points`` drawn from C0's exterior, 0 where the mask took a point out of what is left of it
-    (``exterior``, a subset of the same points)."""
-    return np.where(np.isfinite(cKDTree(exterior).query(points, distance_upper_bound=1e-9)[0]), I, 0.0)
-
-
 def hot_count(points: np.ndarray, I: np.ndarray, failed: list[np.ndarray], config: SelectionConfig) -> int:
     """Count(I > T_a) over the candidates left: a failed pull's neighbours are no candidates any more, so they
     leave the count too (counted, a microwave's panel beside its door drew 14 failed pulls, the last at I = 0.08)."""

@@ -72,11 +72,13 @@ def update_static(c0: Cloud, labels0: np.ndarray, c1: Cloud, labels1: np.ndarray
     return merge(c0.subset(labels0 != MOVING), c1.subset(labels1 == REVEALED), voxel)
 
 
-def masked_exterior(exterior: Cloud, c0: Cloud, labels0: np.ndarray, part: Cloud, margin: float = PART_MASK_MARGIN) -> Cloud:
-    """The interaction map's input once a part is reconstructed (the paper's mask): the exterior
-    without the points C0 labelled moving, nor those within ``margin`` of the part's merged cloud."""
-    on_part = labels0[cKDTree(c0.points).query(exterior.points)[1]] == MOVING
-    return exterior.subset(~on_part & off_seam(exterior.points, part.points, margin))
+def masked_candidates(candidates: np.ndarray, exterior: np.ndarray, c0: Cloud, labels0: np.ndarray, part: Cloud,
+                      margin: float = PART_MASK_MARGIN) -> np.ndarray:
+    """Which of C0's ``exterior`` points stay where the interaction map keeps its values once a part is reconstructed
+    (the paper's mask): the ``candidates`` without the points C0 labelled moving, nor those within ``margin`` of the
+    part's merged cloud."""
+    on_part = labels0[cKDTree(c0.points).query(exterior)[1]] == MOVING
+    return candidates & ~on_part & off_seam(exterior, part.points, margin)
 
 
 def in_rest_box(points: np.ndarray, c0: Cloud) -> np.ndarray:

@@ -2,9 +2,9 @@
 
 Per object (training seeds, all seven categories): the rest-state scan C0, plus the states
 the loop's map sees after it has reconstructed some parts: C0 without those parts' points and
-the seam their mask leaves (``cloud_update.masked_exterior``), down to the static body alone,
+the seam their mask leaves (``cloud_update.masked_candidates``), down to the static body alone,
 where every label is 0 (what teaches termination). The interior an opening revealed stays out,
-as it stays out of the loop's map input (``LoopState.exterior``). Each state is
+as it stays out of the loop's map (``LoopState.candidates``). Each state is
 4,096 FPS points in the scan's own normalised frame (its bounding box into the unit box,
 as the robot normalises C0), with the noise model on, and K = 10 rule-scored pull
 directions per point; optionally Where2Act-style labels too (pulls executed in Drake at

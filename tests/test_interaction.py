@@ -7,7 +7,7 @@ from drake_recon.cli import main
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
 from drake_recon.metrics import n_executed
-from perception.action_selection import PART_MASK_MARGIN, SelectionConfig, best_candidate, hot_count, masked, should_stop
+from perception.action_selection import PART_MASK_MARGIN, SelectionConfig, best_candidate, hot_count, should_stop
 from perception.backbone import BackboneConfig, PointBackbone, ball_query
 from perception.interaction_data import InteractionDataConfig, object_states
 from perception.interaction_net import InteractionNet, InteractionNetConfig
@@ -105,10 +105,6 @@ def test_selection_drops_near_failures_and_terminates():
     hot = np.column_stack([np.linspace(0.0, 0.2, 40), np.zeros(40), np.zeros(40)])  # 40 hot points 5.1 mm apart
     assert hot_count(hot, np.full(40, 0.9), [], cfg) == 40
     assert hot_count(hot, np.full(40, 0.9), [hot[20]], cfg) == 21  # a failed pull drops its neighbours from the count
-    # The map of C0's whole exterior keeps its values where the exterior is left, and gives the masked points 0.
-    left = hot[::2] + 0.0  # a copy of the same coordinates
-    I_left = masked(np.full(40, 0.9), hot, left)
-    assert np.all(I_left[::2] == 0.9) and np.all(I_left[1::2] == 0.0) and hot_count(hot, I_left, [], cfg) == 20
 
 
 @pytest.fixture(scope="module")

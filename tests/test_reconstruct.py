@@ -13,7 +13,7 @@ from drake_recon.evaluation import Truth
 from drake_recon.interact_job import LoopConfig
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.objects.source import ObjectSource
-from drake_recon.reconstruct_job import reconstruct
+from drake_recon.reconstruct_job import _resume, reconstruct
 from drake_recon.reconstruction import CONTACT_OFF_PART, LoopState, ModelFiles, PartModel, ReconstructConfig, off_part, repeated_part
 from drake_recon.twin import check_twin, write_twin
 from perception.action_selection import SelectionConfig
@@ -57,7 +57,7 @@ def test_a_part_pulled_again_is_found_as_the_earlier_part_and_its_neighbours_are
     assert repeated_part([upper, beside, lower], door.motion, door.partial) == 2
     assert repeated_part([upper, beside], door.motion, door.partial) is None
     # The loop keeps one model per part: the part seen again takes its earlier model's place.
-    state = LoopState(static=first.partial, exterior=first.partial, parts=[neighbour, first])
+    state = LoopState(static=first.partial, candidates=np.ones(len(first.partial.points), bool), parts=[neighbour, first])
     state.keep(dc.replace(again, name="part_0"))
     assert [p.name for p in state.parts] == ["part_1", "part_0"] and state.parts[1].motion is again.motion
     state.keep(dc.replace(again, name="part_2"))
@@ -172,6 +172,18 @@ def test_reconstruct_writes_parts_twin_and_report_and_resumes_a_killed_run(tmp_p
     assert second["n_parts_found"] >= first["n_parts_found"]
     stale = out / "iter_1" / "interactability.png"  # redone, or gone where the loop stopped there
     assert not stale.exists() or stale.read_bytes() != b"cut off"
+
+
+def test_a_loop_state_of_an_older_version_is_refused_with_a_clear_error(tmp_path):
+    (tmp_path / "c0").mkdir()
+    (tmp_path / "c0" / "scan.npz").write_bytes(b"")
+    (tmp_path / "iter_0").mkdir()
+    (tmp_path / "iter_0" / "iteration.json").write_text("{}")
+    # Before stop 63 the state kept what was left of C0's exterior as points, not as a mask over it.
+    np.savez(tmp_path / "iter_0" / "state.npz", static_points=np.zeros((3, 3)), exterior_points=np.zeros((2, 3)))
+    with pytest.raises(InputError, match="older drake-recon"):
+        _resume(tmp_path, None, print)
+    assert (tmp_path / "iter_0" / "state.npz").is_file()  # nothing lost
 
 
 @pytest.mark.slow  # minutes on 2 cores; .ci/run runs it

@@ -14,7 +14,7 @@ from drake_recon.metrics import mean_iou, segmentation_accuracy
 from drake_recon.objects.categories import generate
 from perception.cloud_update import (CARRIED, PANEL_SEAM, PANEL_THICKNESS, Cloud, dominant_plane, door_fittings,
                                      labels_the_motion_allows, labels_the_rest_part_holds,
-                                     masked_exterior, merge, opened_amount, panel_angle, part_cloud, start_labels_the_motion_allows,
+                                     masked_candidates, merge, opened_amount, panel_angle, part_cloud, start_labels_the_motion_allows,
                                      start_labels_the_panel_holds, undo_motion, update_static)
 from perception.segmentation_data import (MOVING, REVEALED, STATIC, SegmentationDataConfig, build_dataset, built_with, make_pair,
                                          object_pairs)
@@ -458,9 +458,11 @@ def test_the_mask_takes_the_part_and_its_seam_not_its_neighbour():
     c0 = Cloud(front, np.tile([1.0, 0, 0], (len(front), 1)))
     upper = front[:, 2] > 0.2
     labels = np.where(upper & (front[:, 2] > 0.215), MOVING, STATIC)
-    exterior = masked_exterior(c0, c0, labels, c0.subset(labels == MOVING))
-    assert exterior.points[:, 2].max() < 0.2  # the row left static lay within the seam's margin
-    assert np.count_nonzero(exterior.points[:, 2] < 0.2) > 0.95 * np.count_nonzero(~upper)  # the lower front stays
+    kept = masked_candidates(np.ones(len(front), bool), front, c0, labels, c0.subset(labels == MOVING))
+    assert front[kept, 2].max() < 0.2  # the row left static lay within the seam's margin
+    assert np.count_nonzero(kept) > 0.95 * np.count_nonzero(~upper)  # the lower front stays
+    # What an earlier mask took out stays out.
+    assert not np.any(masked_candidates(~upper, front, c0, np.full(len(front), STATIC), Cloud(front[:1] + 9.0, front[:1])) & upper)
 
 
 @pytest.mark.parametrize("variant", list(MODEL_FILES))
