@@ -74,6 +74,10 @@ APPROACH_STEP = 0.03  # m; the steps of ``come_in_along`` where one edge from th
 FOLLOW_NO_FURTHER = "the robot can follow the fitted motion no further"
 OUT_OF_REACH = "from where the base truly stands the arm cannot reach the pre-contact pose"
 NO_BASE_POSE = "no base pose reaches the approach and the pull"  # planned before anything moves
+# A trash can's lid, reached from above, lies at the edge of the arm's reach, and each drive ends with a fresh odometry
+# error: trash can seed 9's lid was reached on the third drive, seed 4's on the fourth (0 -> 1 of 1 parts each; with two
+# drives both stopped there, and the loop then pulled the body or stopped).
+REACH_DRIVES = 4
 LIMP_DAMPING = 5.0  # N s/m at the cup of a limp arm: at the impedance's 40 a door settling on its spring still crept on after 4 s
 LIMP_HOLD = 500.0  # N/m: a limp arm stays stiff across the part's motion
 
@@ -321,9 +325,9 @@ class Executive:
         """Drive to a base pose for the action, localise against C0 there, and bring the cup to
         its pre-contact pose from where the base truly is; returns why it could not, or None (NO_BASE_POSE: the
         robot has not moved). Where the base ended too far off its plan, the pose is planned again from the
-        corrected belief (a short drive, with an error of its own) once."""
+        corrected belief (a short drive, with an error of its own), for up to REACH_DRIVES drives in all."""
         why = NO_BASE_POSE
-        for _ in range(2):
+        for _ in range(REACH_DRIVES):
             q_pre = self.place_and_reach(point, approach, path_checks, None if c0 is None else c0.points.mean(0))
             if q_pre is None:
                 return why  # the first time nothing moved; the second, the base drove and the arm fell short

@@ -1,4 +1,5 @@
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -175,6 +176,27 @@ def test_localisation_on_a_flat_front_stays_where_odometry_put_it():
     T = register(view, c0, prior_sigma=sigma, pivot=f["base"])
     error = f["E"] @ np.linalg.inv(T)  # the base's true pose error after the correction
     assert np.linalg.norm(error[:2, 3]) < 0.02 and abs(np.arctan2(error[1, 0], error[0, 0])) < np.deg2rad(0.5)
+
+
+def test_a_base_left_out_of_reach_drives_again_up_to_reach_drives():
+    class Robot:  # reach_action's planner and arm, stubbed: the base lands out of reach until drive ``lands``
+        def __init__(self, lands):
+            self.lands, self.drives = lands, 0
+
+        def place_and_reach(self, *_):
+            self.drives += 1
+            return np.zeros(3)
+
+        def reach_from(self, *_):
+            return None if self.drives >= self.lands else executive.OUT_OF_REACH
+
+    c0 = SimpleNamespace(points=np.zeros((2, 3)))  # all reach_action reads of C0: its centre
+    for lands in (1, 3, executive.REACH_DRIVES):
+        robot = Robot(lands)
+        assert Executive.reach_action(robot, np.zeros(3), np.array([1.0, 0, 0]), [], c0) is None and robot.drives == lands
+    robot = Robot(executive.REACH_DRIVES + 1)
+    assert Executive.reach_action(robot, np.zeros(3), np.array([1.0, 0, 0]), [], c0) == executive.OUT_OF_REACH
+    assert robot.drives == executive.REACH_DRIVES
 
 
 def test_a_side_view_that_starts_far_off_is_registered_from_farther():
