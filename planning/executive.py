@@ -47,7 +47,7 @@ COARSE_STRIDE, COARSE_UNTIL = 3, 0.015
 # the view unregistered (storage seed 12: 184 mm off; refrigerator seed 9: 110 mm off, and 15 pulls found no door
 # where C0 put it). When under SIDE_MIN_OVERLAP of the view lands within SIDE_OVERLAP_TOLERANCE of the front view,
 # it is registered again from SIDE_VIEW_REACH (both 2-4 mm off then). From SIDE_VIEW_REACH every time, views that
-# start a few cm off slid instead (microwave seed 0: 43 -> 103 mm); registered well, 45-73 % of a view overlaps.
+# start a few cm off slid instead (microwave seed 0: 43 -> 103 mm). Registered well, 48-73 % of a view overlaps (12 objects).
 SIDE_VIEW_REACH = 0.15  # m
 SIDE_MIN_OVERLAP, SIDE_OVERLAP_TOLERANCE = 0.2, 0.01  # share of the view's points, m
 # m: a voxel's residual against the odometry prior of a localisation. Far above the sensor's 3 mm because a
@@ -330,7 +330,7 @@ class Executive:
         for _ in range(REACH_DRIVES):
             q_pre = self.place_and_reach(point, approach, path_checks, None if c0 is None else c0.points.mean(0))
             if q_pre is None:
-                return why  # the first time nothing moved; the second, the base drove and the arm fell short
+                return why  # the first time nothing moved; later, the base drove and the arm fell short
             why = self.reach_from(q_pre, point, approach, c0)
             if why != OUT_OF_REACH or c0 is None:
                 return why
