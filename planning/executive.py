@@ -42,12 +42,13 @@ HEAD_TOLERANCE, HEAD_PATIENCE = 0.02, 2.0  # rad, s: a view is taken once the he
 # Every COARSE_STRIDE-th source point is used while the correspondence distance exceeds COARSE_UNTIL (m): a
 # neighbour query's cost grows with its bound, and the coarse stages only bring the cloud within the fine ones' reach.
 COARSE_STRIDE, COARSE_UNTIL = 3, 0.015
-# C0's side views onto its front view. The drive there leaves a side view up to 18 cm off (storage seed 12; the yaw's
-# drift times 2-3 m), and from there ICP's 6 cm pairs hold almost none of the right ones: it slid off and gave up,
-# the view unregistered (storage seed 12: 184 mm off; refrigerator seed 9: 110 mm off, and 15 pulls found no door
-# where C0 put it). When under SIDE_MIN_OVERLAP of the view lands within SIDE_OVERLAP_TOLERANCE of the front view,
-# it is registered again from SIDE_VIEW_REACH (both 2-4 mm off then). From SIDE_VIEW_REACH every time, views that
-# start a few cm off slid instead (microwave seed 0: 43 -> 103 mm). Registered well, 48-73 % of a view overlaps (12 objects).
+# A scan's side views onto its front view (C0's and an opened state's). The drive there leaves a side view up to 18 cm
+# off (storage seed 12; the yaw's drift times 2-3 m), and from there ICP's 6 cm pairs hold almost none of the right ones:
+# it slid off and gave up, the view unregistered (storage seed 12: 184 mm off; refrigerator seed 9: 110 mm off, and 15
+# pulls found no door where C0 put it). When under SIDE_MIN_OVERLAP of the view lands within SIDE_OVERLAP_TOLERANCE of
+# the front view, it is registered again from SIDE_VIEW_REACH (both 2-4 mm off then). From SIDE_VIEW_REACH every time,
+# views that start a few cm off slid instead (microwave seed 0: 43 -> 103 mm). Registered well, 48-73 % of a view
+# overlaps (12 objects). In bench_full88 it took over one of storage seed 5's opened states' side views (6.9 -> 4.9 mm).
 SIDE_VIEW_REACH = 0.15  # m
 SIDE_MIN_OVERLAP, SIDE_OVERLAP_TOLERANCE = 0.2, 0.01  # share of the view's points, m
 # m: a voxel's residual against the odometry prior of a localisation. Far above the sensor's 3 mm because a
@@ -959,7 +960,7 @@ def register(source: np.ndarray, target: np.ndarray, max_distance: float = 0.06,
 
 
 def register_side_view(source: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """A side view of C0 (``source``) onto its front view: ``register``, again from SIDE_VIEW_REACH where the first
+    """A scan's side view (``source``) onto its front view: ``register``, again from SIDE_VIEW_REACH where the first
     left under SIDE_MIN_OVERLAP of the view on the front view (it started too far off for ICP's pairs)."""
     tree = cKDTree(target)
 
