@@ -412,7 +412,7 @@ def bench_completion(split: str, per_category: int, work: Path, out: Path) -> tu
                            f"EMD {rows[k]['E_comp_emd']:.2f}")
     rows_md = [(f"{k} (mean over categories)", f"{figures[k]:.3f}", f"{PAPER_COMPLETION[k]:.3f}", f"target <= {COMPLETION_TARGETS[k]}")
                for k in ("E_comp_cd", "E_comp_emd")]
-    rows_md += [("CD / EMD floor (two 2,048-point draws of the 8,192 truth samples)",
+    rows_md += [("CD / EMD floor (two 2,048-point draws of the 8,192 truth samples that share none)",
                  f"{figures['cd_floor']:.3f} / {figures['emd_floor']:.2f}", "-", ""),
                 ("CD of the partial input itself", f"{figures['partial_cd']:.3f}", "-", ""),
                 ("static bodies / moving parts: E_comp CD", f"{figures['static_body']['E_comp_cd']:.3f} / "
@@ -427,16 +427,17 @@ def bench_completion(split: str, per_category: int, work: Path, out: Path) -> tu
 
 def bench_meshing(split: str, per_category: int, work: Path, out: Path) -> tuple[dict, list[tuple[str, str, str, str]]]:
     """E_recon (CD x1e3, EMD x1e2 on 2,048 surface samples) of every mesher on the same completed clouds."""
-    from drake_recon.metrics import chamfer, emd
+    from drake_recon.metrics import chamfer, emd, floor_draw
     from drake_recon.pictures import mesh_error_picture
     from perception.meshing import DEFAULT_MESHER, MESHERS, mesh_cloud, surface_samples
     from perception.train_meshing import THIN_REACH, object_parts, thin_kept
 
     samples, completed, _ = completed_test_parts(split, per_category, work)
     rng = np.random.default_rng(0)
-    truths = [s.truth[rng.choice(len(s.truth), 2048, replace=False)] for s in samples]  # one draw per part, every mesher
-    # What a perfect mesh would score: a second draw of each true surface against the first.
-    others = [s.truth[rng.choice(len(s.truth), 2048, replace=False)] for s in samples]
+    firsts = [rng.choice(len(s.truth), 2048, replace=False) for s in samples]  # one draw per part, every mesher
+    truths = [s.truth[f] for s, f in zip(samples, firsts)]
+    # What a perfect mesh would score: a second draw of each true surface, sharing no sample with the first.
+    others = [s.truth[floor_draw(len(s.truth), f, 2048, rng)] for s, f in zip(samples, firsts)]
     floors = [{"category": s.category, "cd_floor": chamfer(o, gt) * 1e3, "emd_floor": emd(o, gt) * 1e2}
               for s, gt, o in zip(samples, truths, others)]
     floor_keys = ("cd_floor", "emd_floor")
@@ -473,7 +474,7 @@ def bench_meshing(split: str, per_category: int, work: Path, out: Path) -> tuple
                "input": "the completion network's clouds of ground-truth-segmented partial clouds"}
     rows = [(f"{k} ({DEFAULT_MESHER}, the default)", f"{figures[k]:.3f}", f"{PAPER_COMPLETION[k]:.3f}", f"target <= {COMPLETION_TARGETS[k]}")
             for k in ("E_recon_cd", "E_recon_emd")]
-    rows.append(("CD / EMD floor (two 2,048-point draws of the truth samples)", f"{floor['cd_floor']:.3f} / {floor['emd_floor']:.2f}", "-", ""))
+    rows.append(("CD / EMD floor (two 2,048-point draws of the truth samples that share none)", f"{floor['cd_floor']:.3f} / {floor['emd_floor']:.2f}", "-", ""))
     rows += [(f"{m}: CD / EMD / s per part / failed / handle kept", f"{v['E_recon_cd']:.3f} / {v['E_recon_emd']:.3f} / "
               f"{v['mesh_s']:.2f} / {v['failed']} / {v['handle_kept']:.2f}", "-", "best" if m == best else "") for m, v in by_mesher.items()]
     rows.append((f"handle kept = share of a handle's true surface within {THIN_REACH} of the mesh", "", "", ""))

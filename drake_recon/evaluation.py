@@ -14,7 +14,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from drake_recon.metrics import chamfer, emd
+from drake_recon.metrics import chamfer, emd, floor_draw
 from drake_recon.objects.ground_truth import GroundTruth
 from perception.meshing import surface_samples
 from perception.sampling import farthest_point_indices
@@ -77,10 +77,10 @@ class Truth:
 
     def surface_errors(self, part: int, completed: np.ndarray | None, mesh: trimesh.Trimesh | None) -> dict:
         """E_comp and E_recon of one part (world-frame cloud and mesh), with the CD and EMD floors: what two
-        independent draws of the true surface score against each other, below which neither figure can go."""
+        draws of the true surface that share no sample score against each other, below which neither figure can go."""
         truth = self.norm(self.surfaces[part])
-        gt = truth[self.rng.choice(len(truth), EVAL_POINTS, replace=False)]
-        other = truth[self.rng.choice(len(truth), EVAL_POINTS, replace=False)]
+        first = self.rng.choice(len(truth), EVAL_POINTS, replace=False)
+        gt, other = truth[first], truth[floor_draw(len(truth), first, EVAL_POINTS, self.rng)]
         out = {"cd_floor": chamfer(other, gt) * 1e3, "emd_floor": emd(other, gt) * 1e2}
         if completed is not None and len(completed) >= EVAL_POINTS:
             pred = self.norm(completed)[farthest_point_indices(completed, EVAL_POINTS, self.rng)]

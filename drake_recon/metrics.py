@@ -30,6 +30,14 @@ def chamfer(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.mean(da**2) + np.mean(db**2))
 
 
+def floor_draw(n: int, first: np.ndarray, size: int, rng: np.random.Generator) -> np.ndarray:
+    """``size`` indices of ``n`` surface samples that ``first`` (the draw a reconstruction is scored on) does not hold:
+    the CD and EMD floors' second draw. A sample in both draws scores 0, and two draws of 2,048 of 8,192 share a quarter,
+    which put the floor below what the true mesh itself scores (bench_full88's dishwasher 0 body: 1.39 against 1.84)."""
+    rest = np.delete(np.arange(n), first)
+    return rest[rng.choice(len(rest), size, replace=False)]
+
+
 def emd(a: np.ndarray, b: np.ndarray) -> float:
     """EMD: mean distance under the optimal one-to-one matching of two equal-size samples (exact)."""
     if len(a) != len(b):

@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
-from drake_recon.metrics import chamfer, emd
+from drake_recon.metrics import chamfer, emd, floor_draw
 from perception.completion_data import moving_partial, static_partial
 from perception.completion_net import MOTION_DIM, CompletionNet, CompletionNetConfig, PartFrame
 from perception.object_datasets import object_of, split_files
@@ -136,8 +136,8 @@ def evaluate(net: CompletionNet, samples: list[CompletionSample], seed: int = 1,
         completed = frame.back(net.complete(x, m))
         infer = time.perf_counter() - t
         pred = completed[farthest_point_indices(completed, EVAL_POINTS, rng)]
-        gt = s.truth[rng.choice(len(s.truth), EVAL_POINTS, replace=False)]
-        other = s.truth[rng.choice(len(s.truth), EVAL_POINTS, replace=False)]
+        first = rng.choice(len(s.truth), EVAL_POINTS, replace=False)
+        gt, other = s.truth[first], s.truth[floor_draw(len(s.truth), first, EVAL_POINTS, rng)]
         rows.append({"category": s.category, "part": s.part, "static": not s.motion.any(), "E_comp_cd": chamfer(pred, gt) * 1e3,
                      "E_comp_emd": emd(pred, gt) * 1e2 if with_emd else float("nan"), "cd_floor": chamfer(other, gt) * 1e3,
                      "emd_floor": emd(other, gt) * 1e2 if with_emd else float("nan"),

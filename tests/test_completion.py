@@ -7,7 +7,7 @@ from scipy.spatial import cKDTree
 
 from drake_recon.config import MODELS_DIR
 from drake_recon.errors import InputError
-from drake_recon.metrics import chamfer, emd
+from drake_recon.metrics import chamfer, emd, floor_draw
 from perception.completion_data import CompletionDataConfig, moving_partial, object_surfaces, static_partial
 from perception.completion_net import (BODY_DRAWS, SUPPORT_BAND, CompletionNet, PartFrame, complete_part, inside_material,
                                       with_underside)
@@ -170,3 +170,12 @@ def test_shipped_weights_load_with_their_card():
     assert (MODELS_DIR / "completion.md").is_file()
     m = net.card["metrics"]
     assert m["E_comp_cd"] < m["partial_cd"], "completion must beat its own input"
+
+
+def test_a_floors_second_draw_shares_no_sample_with_the_first():
+    rng = np.random.default_rng(0)
+    first = rng.choice(8192, 2048, replace=False)
+    second = floor_draw(8192, first, 2048, rng)
+    assert len(second) == len(np.unique(second)) == 2048 and not np.isin(second, first).any()
+    with pytest.raises(ValueError):  # too few samples left for a second draw
+        floor_draw(3000, rng.choice(3000, 2048, replace=False), 2048, rng)

@@ -111,11 +111,13 @@ def test_the_true_surface_scores_its_floors_and_covers_its_interior(object_dirs,
     mesh = truth.meshes[door]
     exact = truth.surface_errors(door, trimesh.sample.sample_surface(mesh, 4096, seed=1)[0], mesh)
     assert 0 < exact["cd_floor"] and 0 < exact["emd_floor"]
-    for k in ("cd", "emd"):  # a perfect reconstruction scores about its floor, not 0
-        assert exact[f"E_comp_{k}"] == pytest.approx(exact[f"{k}_floor"], rel=0.5)
-        assert exact[f"E_recon_{k}"] == pytest.approx(exact[f"{k}_floor"], rel=0.5)
+    # A perfect reconstruction scores about its floor, not 0 and not a third above it, as it did while the floor's two
+    # draws shared a quarter of their samples.
+    for k, rel in (("cd", 0.15), ("emd", 0.25)):
+        assert exact[f"E_comp_{k}"] == pytest.approx(exact[f"{k}_floor"], rel=rel)
+        assert exact[f"E_recon_{k}"] == pytest.approx(exact[f"{k}_floor"], rel=rel)
     moved = truth.surface_errors(door, None, mesh.copy().apply_translation([0.03, 0.0, 0.0]))
-    assert moved["E_recon_cd"] > 3 * moved["cd_floor"] and moved["E_recon_emd"] > 1.5 * moved["emd_floor"]
+    assert moved["E_recon_cd"] > 2 * moved["cd_floor"] and moved["E_recon_emd"] > 1.5 * moved["emd_floor"]
     # Interior coverage, part by part: the true meshes cover every interior sample, the body's alone not the parts'.
     assert truth.interior_coverage(truth.meshes) == 1.0 and truth.interior_coverage([]) == 0.0
     body = truth.gt.body_index
