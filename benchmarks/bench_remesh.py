@@ -23,6 +23,7 @@ from drake_recon.bench_full import network_runs, saved_part
 from drake_recon.errors import InputError
 from drake_recon.objects.ground_truth import GroundTruth
 from drake_recon.reconstruct_job import run_truth
+from drake_recon.reconstruction import saved_fittings
 from perception.interaction_data import scan_frame
 from perception.meshing import DEFAULT_MESHER, MESHERS, network_mesh
 from perception.scanning import Scan
@@ -55,7 +56,7 @@ def score(run: Path, report: dict, meshers: list[str]) -> dict:
             truth.rng = np.random.default_rng(k)  # the same truth draws for every mesher
             try:
                 meshes.append(network_mesh(saved["completed"], saved["partial_points"], saved["partial_normals"], kind, T_NS,
-                                           mesher, seen_by)[0])
+                                           mesher, seen_by, saved_fittings(saved))[0])
             except InputError:  # that mesher made nothing of this cloud: it scores as missing
                 continue
             errors.append(truth.surface_errors(part, None, meshes[-1]))

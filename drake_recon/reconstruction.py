@@ -79,17 +79,25 @@ class PartModel:
     how: str
     mesh: trimesh.Trimesh
     true_part: int | None = None  # evaluation: the ground-truth part the action opened
+    fittings: np.ndarray = dc.field(default_factory=lambda: np.zeros((0, 3)))  # a door's inner fittings, in ``completed`` too
 
     def save(self, out: Path) -> None:
         np.savez_compressed(out / f"{self.name}.npz", partial_points=self.partial.points, partial_normals=self.partial.normals,
-                            completed=self.completed)
+                            completed=self.completed, fittings=self.fittings)
         self.mesh.export(out / f"{self.name}.obj")
 
     @staticmethod
     def load(out: Path, name: str, motion: FittedMotion | None, how: str, true_part: int | None) -> "PartModel":
         d = np.load(out / f"{name}.npz")
         mesh = trimesh.load(out / f"{name}.obj", force="mesh", process=False)
-        return PartModel(name, motion, Cloud(d["partial_points"], d["partial_normals"]), d["completed"], how, mesh, true_part)
+        return PartModel(name, motion, Cloud(d["partial_points"], d["partial_normals"]), d["completed"], how, mesh, true_part,
+                         saved_fittings(d))
+
+
+def saved_fittings(saved) -> np.ndarray:
+    """A saved part's inner fittings (``PartModel.save``); none in a part saved before stop 64, which kept them only in
+    its completed cloud."""
+    return saved["fittings"] if "fittings" in saved else np.zeros((0, 3))
 
 
 @dc.dataclass
@@ -399,6 +407,7 @@ class Loop:
         completed_n, how = self.perception.complete(self.to_norm(merged.points), self.motion_n(motion), normals=merged.normals,
                                                     true_part=part, to_norm=self.to_norm)
         completed = self.to_world(completed_n)
+        fittings = np.zeros((0, 3))
         if not self.perception.oracle:  # the oracle's completion is the true surface already
             fittings = door_fittings(S, L0, C1, L1, fit.type, fit.origin, fit.direction, fit.range, merged)
             if len(fittings):
@@ -412,10 +421,11 @@ class Loop:
         if self.perception.oracle:  # the true surface already
             mesh = mesh_cloud(completed, self.config.mesher, kind=kind)
         else:  # as the body's walls: P0 saw a panel's outer face, P1 moved back its inner one
-            mesh, meshing = network_mesh(completed, merged.points, merged.normals, kind, self.T_NS, self.config.mesher)
+            mesh, meshing = network_mesh(completed, merged.points, merged.normals, kind, self.T_NS, self.config.mesher,
+                                         fittings=fittings)
             how = f"{how}; {meshing}"
         self.clock("meshing", t0)
-        model = PartModel(name, motion, merged, completed, how, mesh, part if part >= 0 else None)
+        model = PartModel(name, motion, merged, completed, how, mesh, part if part >= 0 else None, fittings)
         model.save(iter_dir)
         completion_picture(self.to_norm(merged.points), completed_n, self.to_norm(self.truth.surfaces[part]) if part >= 0 else completed_n,
                            iter_dir / "completion.png", f"{name}: {how}")

@@ -36,6 +36,11 @@ PANEL_RESOLUTION = 72
 # E_recon CD (16 draws) 1.696 at 56 cells, 1.689 at 64, 1.700 at 72; the body's share of the interior covered 0.524,
 # 0.537, 0.535 (table 0: 0.393 -> 0.456 at 64).
 BODY_RESOLUTION = 64
+# m; the alpha shape's radius over a door's inner fittings, about their spacing (0.023-0.036 on 14 training fridges' doors).
+# UNDC, their points in the door's cloud, meshes little of them (a fridge door's bins, 100-700 points); on those 14 doors
+# their alpha shape beside gained 0.057 of the door's interior covered at a CD 0.006 lower, and at 4 spacings
+# (``mesh_cloud``'s default) spanned past the bins, CD 0.028 higher (stop 64).
+FITTINGS_ALPHA = 0.04
 # Which grid a cloud is meshed on: a drawer's or a box's (UNDC's default), a panel's (a door, a lid), a static body's.
 RESOLUTIONS = {"part": None, "panel": PANEL_RESOLUTION, "body": BODY_RESOLUTION}
 
@@ -47,10 +52,12 @@ def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
     return pcd
 
 
-def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: Path = UNDC_WEIGHTS, kind: str = "part") -> trimesh.Trimesh:
+def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: Path = UNDC_WEIGHTS, kind: str = "part",
+               alpha: float | None = None) -> trimesh.Trimesh:
     """A triangle mesh through ``points`` (N, 3); an error names what went wrong instead of an empty mesh.
     ``kind`` (``RESOLUTIONS``): the cloud is a drawer's or a box's ("part"), a revolute part's ("panel": a door, a lid)
-    or a static body's ("body"); UNDC meshes each on its own grid."""
+    or a static body's ("body"); UNDC meshes each on its own grid. ``alpha``: the alpha shape's radius, by default
+    four of the cloud's spacings."""
     if mesher not in MESHERS:
         raise InputError(f"unknown mesher {mesher!r}; use one of {', '.join(MESHERS)}")
     if kind not in RESOLUTIONS:
@@ -75,7 +82,7 @@ def mesh_cloud(points: np.ndarray, mesher: str = DEFAULT_MESHER, undc_weights: P
     elif mesher == "ball_pivoting":
         mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_ball_pivoting(pcd, o3d.utility.DoubleVector([1.5 * h, 3 * h, 6 * h]))
     else:
-        mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_alpha_shape(pcd, 4 * h)
+        mesh = o3d.geometry.TriangleMesh.create_from_point_cloud_alpha_shape(pcd, alpha or 4 * h)
     out = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles), process=True)
     if len(out.faces) == 0:
         raise InputError(f"{mesher} made no triangle from {len(points)} points")
@@ -173,13 +180,21 @@ def as_plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, co
 
 
 def network_mesh(completed: np.ndarray, points: np.ndarray, normals: np.ndarray, kind: str, T_N: np.ndarray,
-                 mesher: str = DEFAULT_MESHER, scans: list[Scan] = ()) -> tuple[trimesh.Trimesh, str]:
+                 mesher: str = DEFAULT_MESHER, scans: list[Scan] = (), fittings: np.ndarray = np.zeros((0, 3))) -> tuple[trimesh.Trimesh, str]:
     """The mesh the loop makes of a network's ``completed`` cloud (world frame) of a ``kind`` (``RESOLUTIONS``) whose
     scanned cloud is ``points``, ``normals``: a moving part's with the measured points its completion left out
     (``with_measured``), a static body's from its completion alone and carved by the free space ``scans`` saw; the
-    walls of both as plates. One place, so that ``benchmarks/bench_remesh.py`` meshes as the loop does. Says what it did."""
+    walls of both as plates. A door's inner ``fittings`` (``cloud_update.door_fittings``, in ``completed`` too) get an
+    alpha shape of their own as well. One place, so that ``benchmarks/bench_remesh.py`` meshes as the loop does. Says
+    what it did."""
     cloud = completed if kind == "body" else with_measured(completed, points)
     mesh, plates = as_plates(mesh_cloud(cloud, mesher, kind=kind), points, normals, cloud, T_N)
+    if len(fittings):
+        try:
+            mesh = trimesh.util.concatenate([mesh, mesh_cloud(fittings, "alpha_shape", alpha=FITTINGS_ALPHA)])
+            plates = f"{plates}; its fittings' {len(fittings)} points also as an alpha shape"
+        except InputError as e:  # too few, or too far apart for a triangle
+            plates = f"{plates}; its fittings not meshed on their own ({e})"
     if kind != "body":
         return mesh, f"meshed with {len(cloud) - len(completed)} measured points it left out; {plates}"
     mesh, carving = carved(mesh, scans)

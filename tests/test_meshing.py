@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from drake_recon.errors import InputError
 from drake_recon.metrics import chamfer
-from perception.meshing import as_plates, carved, mesh_cloud, surface_samples, with_measured
+from perception.meshing import as_plates, carved, mesh_cloud, network_mesh, surface_samples, with_measured
 from perception.meshing_net import Grid, UNDCConfig, UNDCNet, dual_contour, edge_band, targets, vertex_features
 from perception.scanning import Scan
 from perception.train_meshing import CloudNoise, MeshingTrainConfig, noisy_cloud, object_parts, thin_kept, train
@@ -163,6 +163,26 @@ def test_a_sheet_on_a_walls_inner_face_stays_there_where_the_wall_is_thinner():
     # Moved onto the thin part's outer face, the sheet had left the inner face 0.02 away (95th percentile).
     assert np.quantile(samples.query(inner)[0], 0.95) < 0.004, how
     assert np.quantile(samples.query(inner + [0.02, 0, 0])[0], 0.95) < 0.005, how  # the copy on the outer face
+
+
+def test_a_doors_sparse_fittings_are_meshed_on_their_own():
+    # A door panel's dense cloud, and a bin's floor 3-9 cm behind it that the opened scans saw in 50 points (4 cm apart, as a
+    # fridge door's bins): in the door's cloud alone UNDC meshes a quarter of it; their alpha shape beside, two thirds.
+    panel = trimesh.creation.box(extents=(0.04, 0.6, 0.6))
+    board = trimesh.creation.box(extents=(0.06, 0.5, 0.01)).apply_translation([-0.05, 0.0, 0.0])
+    points, faces = trimesh.sample.sample_surface(panel, 4000, seed=1)
+    fittings = trimesh.sample.sample_surface(board, 50, seed=2)[0]
+    truth = surface_samples(board, 3000, seed=3)
+
+    def covered(fit):
+        mesh, how = network_mesh(np.concatenate([points, fittings]), points, panel.face_normals[faces], "panel", np.eye(4), fittings=fit)
+        return np.mean(cKDTree(surface_samples(mesh, 200_000, seed=4)).query(truth)[0] < 0.01), len(mesh.faces), how
+
+    alone, n_alone, _ = covered(np.zeros((0, 3)))
+    beside, _, how = covered(fittings)
+    assert alone < 0.35 and beside > 0.6 and "its fittings' 50 points also as an alpha shape" in how
+    few, n_few, how = covered(fittings[:3])  # too few for a triangle: said, and the mesh is the door's alone
+    assert n_few == n_alone and "fittings not meshed on their own" in how
 
 
 def test_faces_a_camera_saw_through_are_carved_away_and_nothing_it_could_not_see():
