@@ -36,8 +36,8 @@ PANEL_RESOLUTION = 72
 # E_recon CD (16 draws) 1.696 at 56 cells, 1.689 at 64, 1.700 at 72; the body's share of the interior covered 0.524,
 # 0.537, 0.535 (table 0: 0.393 -> 0.456 at 64).
 BODY_RESOLUTION = 64
-# m; the alpha shape's radius over a door's inner fittings, about their spacing (0.023-0.036 on 14 training fridges' doors).
-# UNDC, their points in the door's cloud, meshes little of them (a fridge door's bins, 100-700 points); on those 14 doors
+# m; the alpha shape's radius over a door's inner fittings, about their spacing (0.023-0.036 m on 14 doors of 11
+# training fridges). UNDC, their points in the door's cloud, meshes little of them (a fridge door's bins, 100-700 points); on those 14 doors
 # their alpha shape beside gained 0.057 of the door's interior covered at a CD 0.006 lower, and at 4 spacings
 # (``mesh_cloud``'s default) spanned past the bins, CD 0.028 higher (stop 64).
 FITTINGS_ALPHA = 0.04
@@ -180,7 +180,7 @@ def as_plates(mesh: trimesh.Trimesh, points: np.ndarray, normals: np.ndarray, co
 
 
 def network_mesh(completed: np.ndarray, points: np.ndarray, normals: np.ndarray, kind: str, T_N: np.ndarray,
-                 mesher: str = DEFAULT_MESHER, scans: list[Scan] = (), fittings: np.ndarray = np.zeros((0, 3))) -> tuple[trimesh.Trimesh, str]:
+                 mesher: str = DEFAULT_MESHER, scans: list[Scan] = (), fittings: np.ndarray = ()) -> tuple[trimesh.Trimesh, str]:
     """The mesh the loop makes of a network's ``completed`` cloud (world frame) of a ``kind`` (``RESOLUTIONS``) whose
     scanned cloud is ``points``, ``normals``: a moving part's with the measured points its completion left out
     (``with_measured``), a static body's from its completion alone and carved by the free space ``scans`` saw; the
