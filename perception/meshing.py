@@ -37,9 +37,9 @@ PANEL_RESOLUTION = 72
 # 0.537, 0.535 (table 0: 0.393 -> 0.456 at 64).
 BODY_RESOLUTION = 64
 # m; the alpha shape's radius over a door's inner fittings, about their spacing (0.023-0.036 m on 14 doors of 11
-# training fridges). UNDC, their points in the door's cloud, meshes little of them (a fridge door's bins, 100-700 points); on those 14 doors
-# their alpha shape beside gained 0.057 of the door's interior covered at a CD 0.006 lower, and at 4 spacings
-# (``mesh_cloud``'s default) spanned past the bins, CD 0.028 higher (stop 64).
+# training fridges). UNDC, their points in the door's cloud, meshes little of them (a fridge door's bins, 100-700
+# points); on those 14 doors their alpha shape beside gained 0.057 of the door's interior covered at a CD 0.006 lower,
+# and at 4 spacings (``mesh_cloud``'s default) spanned past the bins, CD 0.028 higher (stop 64).
 FITTINGS_ALPHA = 0.04
 # Which grid a cloud is meshed on: a drawer's or a box's (UNDC's default), a panel's (a door, a lid), a static body's.
 RESOLUTIONS = {"part": None, "panel": PANEL_RESOLUTION, "body": BODY_RESOLUTION}
